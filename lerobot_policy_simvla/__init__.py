@@ -1,0 +1,7 @@
+"""SimVLA as a LeRobot policy plugin. Importing registers the `simvla` policy type."""
+
+from .configuration_simvla import SimVLAConfig
+from .modeling_simvla import SimVLAPolicy
+from .processor_simvla import make_simvla_pre_post_processors
+
+__all__ = ["SimVLAConfig", "SimVLAPolicy", "make_simvla_pre_post_processors"]

@@ -1,0 +1,2 @@
+from .dataset_replay import DatasetReplayEnvConfig
+from .libero_pro import LiberoProEnvConfig

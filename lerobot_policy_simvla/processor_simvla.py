@@ -1,0 +1,87 @@
+"""Pre/post-processors: LeRobot's standard steps, with the stats checked before anything runs.
+
+LeRobot's normalizer silently passes a feature through when its stats are missing; a SimVLA trained
+or evaluated that way produces numbers that mean nothing (ref §5: the authors' 0 % reports), so here a
+normalised feature without usable stats is an error.
+"""
+
+import math
+from typing import Any
+
+import torch
+from lerobot.configs import FeatureType, NormalizationMode
+from lerobot.processor import (
+    AddBatchDimensionProcessorStep,
+    DeviceProcessorStep,
+    NormalizerProcessorStep,
+    PolicyAction,
+    PolicyProcessorPipeline,
+    RenameObservationsProcessorStep,
+    UnnormalizerProcessorStep,
+)
+from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
+from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME, POLICY_PREPROCESSOR_DEFAULT_NAME
+
+from .configuration_simvla import SimVLAConfig
+
+REQUIRED_STATS = {
+    NormalizationMode.MEAN_STD: ("mean", "std"),
+    NormalizationMode.MIN_MAX: ("min", "max"),
+    NormalizationMode.QUANTILES: ("q01", "q99"),
+    NormalizationMode.QUANTILE10: ("q10", "q90"),
+}
+
+
+def check_stats(config: SimVLAConfig, stats: dict[str, dict[str, Any]] | None) -> None:
+    """Every feature with a non-identity normalization needs finite stats with a positive spread."""
+    features = {**config.input_features, **config.output_features}
+    for key, ft in features.items():
+        mode = config.normalization_mapping.get(ft.type.value, NormalizationMode.IDENTITY)
+        if mode is NormalizationMode.IDENTITY:
+            continue
+        names = REQUIRED_STATS[mode]
+        entry = (stats or {}).get(key)
+        if entry is None or any(n not in entry for n in names):
+            raise ValueError(
+                f"normalization stats {names} for {key!r} ({mode.value}) are missing. Train from a LeRobot dataset "
+                "(its meta/stats.json), load a checkpoint whose processors hold them, or set "
+                f"--policy.normalization_mapping to IDENTITY for {ft.type.value} on purpose")
+        lo, hi = (torch.as_tensor(entry[n], dtype=torch.float64) for n in names)
+        if lo.shape != ft.shape or hi.shape != ft.shape:
+            raise ValueError(f"stats for {key!r} have shape {tuple(lo.shape)}, the feature has {ft.shape}")
+        if not (torch.isfinite(lo).all() and torch.isfinite(hi).all()):
+            raise ValueError(f"stats for {key!r} contain NaN or inf: recompute the dataset stats")
+        spread = hi if mode is NormalizationMode.MEAN_STD else hi - lo
+        if (spread <= 0).any():
+            bad = [i for i, s in enumerate(spread.tolist()) if not s > 0 or math.isnan(s)]
+            raise ValueError(f"stats for {key!r} have zero/negative {'std' if mode is NormalizationMode.MEAN_STD else 'range'}"
+                             f" in dims {bad}: a constant dimension cannot be normalised; drop it or use IDENTITY")
+
+
+def make_simvla_pre_post_processors(
+    config: SimVLAConfig, dataset_stats: dict[str, dict[str, Any]] | None = None
+) -> tuple[PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
+           PolicyProcessorPipeline[PolicyAction, PolicyAction]]:
+    check_stats(config, dataset_stats)
+    features = {**config.input_features, **config.output_features}
+    preprocessor = PolicyProcessorPipeline[dict[str, Any], dict[str, Any]](
+        steps=[
+            RenameObservationsProcessorStep(rename_map={}),
+            AddBatchDimensionProcessorStep(),
+            DeviceProcessorStep(device=config.device),
+            NormalizerProcessorStep(features=features, norm_map=config.normalization_mapping,
+                                    stats=dataset_stats, eps=config.normalization_eps),
+        ],
+        name=POLICY_PREPROCESSOR_DEFAULT_NAME,
+    )
+    postprocessor = PolicyProcessorPipeline[PolicyAction, PolicyAction](
+        steps=[
+            UnnormalizerProcessorStep(features=config.output_features, norm_map=config.normalization_mapping,
+                                      stats=dataset_stats, eps=config.normalization_eps),
+            DeviceProcessorStep(device="cpu"),
+        ],
+        name=POLICY_POSTPROCESSOR_DEFAULT_NAME,
+        to_transition=policy_action_to_transition,
+        to_output=transition_to_policy_action,
+    )
+    return preprocessor, postprocessor

@@ -1,0 +1,112 @@
+"""VLM encoders E_φ: camera views + instruction → fused tokens Z_t (paper §3.1), no LM head, no generation.
+
+A backbone only has to turn (images, text ids) into a token sequence. Adding another Hugging Face VLM
+means one more small class here and an entry in BACKBONES; the action head never changes.
+"""
+
+from pathlib import Path
+
+import torch
+from torch import nn
+from transformers import AutoConfig, AutoModel, AutoTokenizer, PretrainedConfig
+
+
+class VLMBackbone(nn.Module):
+    """Interface. `encode` takes normalised views (B, V, 3, S, S), a view mask (B, V) of valid views
+    (a prefix), text ids (B, L) and a text mask (B, L) or None; returns tokens (B, N, D) and their mask."""
+
+    hidden_size: int
+    patch_multiple: int  # image side must be a multiple of this
+    max_image_size: int | None = None
+
+    def encode_views(self, pixels: torch.Tensor) -> torch.Tensor:  # (N, 3, S, S) -> (N, T, D)
+        raise NotImplementedError
+
+    def embed_text(self, input_ids: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def fuse(self, embeds: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        raise NotImplementedError
+
+    def encode(self, images, image_mask, input_ids, text_mask):
+        b, v = images.shape[:2]
+        views = self.encode_views(images.flatten(0, 1))
+        views = views.reshape(b, v * views.shape[1], views.shape[2])
+        tokens_per_view = views.shape[1] // v
+        mask = None
+        if text_mask is not None:
+            mask = torch.cat([image_mask.repeat_interleave(tokens_per_view, dim=1), text_mask.bool()], dim=1)
+        embeds = torch.cat([views, self.embed_text(input_ids).to(views.dtype)], dim=1)
+        return self.fuse(embeds, mask), mask
+
+    def check_image_size(self, size: int) -> None:
+        if size % self.patch_multiple:
+            raise ValueError(f"image_size {size} is not a multiple of {self.patch_multiple} (patch size × pixel "
+                             f"shuffle of this backbone): use e.g. {size // self.patch_multiple * self.patch_multiple or self.patch_multiple}")
+        if self.max_image_size is not None and size > self.max_image_size:
+            raise ValueError(f"image_size {size} exceeds the backbone's maximum {self.max_image_size}")
+
+
+class SmolVLMBackbone(VLMBackbone):
+    """Idefics3 / SmolVLM: SigLIP per view → pixel-shuffle connector → [views | text] through the LM.
+    Z_t is the LM's last hidden state (after its final norm) over all tokens (ref §1); the LM stays causal."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model  # Idefics3Model / SmolVLMModel: vision_model, connector, text_model
+        vc = model.config.vision_config
+        self.hidden_size = model.config.text_config.hidden_size
+        self.patch_multiple = vc.patch_size * model.config.scale_factor
+        self.max_image_size = vc.image_size
+
+    def encode_views(self, pixels):
+        dtype = self.model.connector.modality_projection.proj.weight.dtype
+        feats = self.model.vision_model(pixel_values=pixels.to(dtype)).last_hidden_state
+        return self.model.connector(feats)
+
+    def embed_text(self, input_ids):
+        return self.model.text_model.get_input_embeddings()(input_ids)
+
+    def fuse(self, embeds, mask):
+        return self.model.text_model(inputs_embeds=embeds, attention_mask=mask, use_cache=False).last_hidden_state
+
+
+class Florence2Backbone(VLMBackbone):
+    """Florence-2: DaViT + projector per view → [views | text] through the BART encoder; decoder dropped."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.vision_tower, self.projector = model.vision_tower, model.multi_modal_projector
+        self.encoder = model.language_model.get_encoder()
+        self.hidden_size = model.config.text_config.d_model
+        self.patch_multiple = 32  # DaViT downsamples ×32
+
+    def encode_views(self, pixels):
+        dtype = self.projector.image_projection.weight.dtype
+        return self.projector(self.vision_tower(pixels.to(dtype)).last_hidden_state)
+
+    def embed_text(self, input_ids):
+        return self.encoder.embed_tokens(input_ids)
+
+    def fuse(self, embeds, mask):
+        return self.encoder(inputs_embeds=embeds, attention_mask=mask).last_hidden_state
+
+
+BACKBONES = {"idefics3": SmolVLMBackbone, "smolvlm": SmolVLMBackbone, "florence2": Florence2Backbone}
+
+
+def load_backbone(source: str | Path, load_weights: bool) -> tuple[VLMBackbone, PretrainedConfig]:
+    """Build the backbone from a hub id or a directory: pretrained weights, or random init from its config."""
+    hf_config = AutoConfig.from_pretrained(source)
+    if hf_config.model_type not in BACKBONES:
+        raise ValueError(f"VLM {source!r} has model_type {hf_config.model_type!r}; supported: {sorted(BACKBONES)}. "
+                         "Add a VLMBackbone subclass in lerobot_policy_simvla/vlm.py to use another VLM")
+    model = AutoModel.from_pretrained(source) if load_weights else AutoModel.from_config(hf_config)
+    return BACKBONES[hf_config.model_type](model), hf_config
+
+
+def load_tokenizer(source: str | Path):
+    tokenizer = AutoTokenizer.from_pretrained(source)
+    if tokenizer.pad_token_id is None:
+        raise ValueError(f"tokenizer of {source!r} has no pad token; SimVLA pads instructions to a fixed length")
+    return tokenizer

@@ -1,0 +1,106 @@
+"""Shared fixtures: tiny VLMs of the real architectures and small LeRobot datasets, all built offline."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("WANDB_MODE", "disabled")
+BIN = Path(sys.executable).parent
+
+
+@pytest.fixture(scope="session")
+def tiny_smolvlm(tmp_path_factory) -> Path:
+    from lerobot_policy_simvla.offline_vlm import build_tiny_smolvlm
+
+    return build_tiny_smolvlm(tmp_path_factory.mktemp("tiny_smolvlm"))
+
+
+@pytest.fixture(scope="session")
+def tiny_florence2(tmp_path_factory) -> Path:
+    from lerobot_policy_simvla.offline_vlm import build_tiny_florence2
+
+    return build_tiny_florence2(tmp_path_factory.mktemp("tiny_florence2"))
+
+
+def write_dataset(root: Path, repo_id: str = "local/tiny", episodes: int = 2, length: int = 20, size: int = 32,
+                  seed: int = 0) -> Path:
+    """LIBERO-shaped dataset (2 cameras, 8-d state, 7-d action) whose actions depend on the state,
+    so a policy can learn it."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    img = {"dtype": "image", "shape": (size, size, 3), "names": ["height", "width", "channel"]}
+    features = {
+        "observation.images.image": img, "observation.images.image2": dict(img),
+        "observation.state": {"dtype": "float32", "shape": (8,), "names": [f"s{i}" for i in range(8)]},
+        "action": {"dtype": "float32", "shape": (7,), "names": [f"a{i}" for i in range(7)]},
+    }
+    ds = LeRobotDataset.create(repo_id=repo_id, fps=10, features=features, root=root, use_videos=False)
+    rng = np.random.default_rng(seed)
+    for ep in range(episodes):
+        task = ["pick up the black bowl", "put the bowl on the plate"][ep % 2]
+        for t in range(length):
+            state = rng.normal(size=8).astype(np.float32)
+            ds.add_frame({
+                "observation.images.image": rng.integers(0, 255, (size, size, 3), dtype=np.uint8),
+                "observation.images.image2": rng.integers(0, 255, (size, size, 3), dtype=np.uint8),
+                "observation.state": state,
+                "action": np.tanh(state[:7] + 0.1 * t).astype(np.float32),
+                "task": task,
+            })
+        ds.save_episode()
+    ds.finalize()
+    return root
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory) -> Path:
+    return write_dataset(tmp_path_factory.mktemp("datasets") / "tiny")
+
+
+def tiny_policy_flags(vlm_dir: Path) -> list[str]:
+    """A SimVLA small enough to train in seconds on CPU, same code paths as the paper model."""
+    return [f"--policy.vlm_model_name={vlm_dir}", "--policy.load_vlm_weights=false", "--policy.image_size=64",
+            "--policy.head_hidden_size=32", "--policy.head_depth=2", "--policy.head_num_heads=4",
+            "--policy.device=cpu", "--policy.dtype=float32", "--policy.push_to_hub=false"]
+
+
+def run_cli(name: str, *args: str, timeout: int = 900, check: bool = True, env=None) -> subprocess.CompletedProcess:
+    """Run a real lerobot console script (lerobot-train, lerobot-eval) from this venv."""
+    proc = subprocess.run([str(BIN / name), *args], capture_output=True, text=True, timeout=timeout,
+                          env={**os.environ, **(env or {})})
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{name} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}")
+    return proc
+
+
+def make_config(vlm_dir: Path, **overrides):
+    from lerobot.configs import FeatureType, PolicyFeature
+
+    from lerobot_policy_simvla import SimVLAConfig
+
+    kwargs = dict(device="cpu", vlm_model_name=str(vlm_dir), load_vlm_weights=False, image_size=64,
+                  head_hidden_size=32, head_depth=2, head_num_heads=4,
+                  input_features={"observation.images.image": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
+                                  "observation.images.image2": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
+                                  "observation.state": PolicyFeature(FeatureType.STATE, (8,))},
+                  output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))})
+    kwargs.update(overrides)
+    return SimVLAConfig(**kwargs)
+
+
+def make_batch(batch_size: int = 2, chunk: int = 10, seed: int = 0, size: int = 32) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    return {
+        "observation.images.image": torch.rand(batch_size, 3, size, size, generator=g),
+        "observation.images.image2": torch.rand(batch_size, 3, size, size, generator=g),
+        "observation.state": torch.randn(batch_size, 8, generator=g),
+        "task": ["pick up the black bowl", "put it on the plate"][:batch_size] * (batch_size // 2 or 1),
+        "action": torch.randn(batch_size, chunk, 7, generator=g),
+        "action_is_pad": torch.zeros(batch_size, chunk, dtype=torch.bool),
+    }

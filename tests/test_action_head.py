@@ -1,0 +1,76 @@
+import pytest
+import torch
+
+from lerobot_policy_simvla.action_head import ActionHead
+
+DIMS = dict(action_dim=7, state_dim=8, context_dim=960, chunk_size=10)
+
+
+@pytest.mark.parametrize("size,expected", [((768, 12, 12), 86_229_511), ((1024, 24, 16), 303_876_103)])
+def test_concat_head_parameter_counts_match_the_paper_heads(size, expected):
+    with torch.device("meta"):
+        head = ActionHead(**DIMS, hidden_size=size[0], depth=size[1], num_heads=size[2])
+    assert sum(p.numel() for p in head.parameters()) == expected
+
+
+def tiny_head(conditioning="concat", **kw):
+    torch.manual_seed(0)
+    return ActionHead(action_dim=7, state_dim=8, context_dim=24, chunk_size=10, hidden_size=32, depth=2,
+                      num_heads=4, conditioning=conditioning, **kw).eval()
+
+
+def inputs(b=2, length=12):
+    g = torch.Generator().manual_seed(0)
+    z = torch.randn(b, length, 24, generator=g)
+    mask = torch.ones(b, length, dtype=torch.bool)
+    mask[1, 8:] = False  # sample 1 has 4 padded context tokens
+    return z, mask, torch.randn(b, 8, generator=g), torch.randn(b, 10, 7, generator=g), torch.rand(b, generator=g)
+
+
+@pytest.mark.parametrize("conditioning", ["concat", "cross_attention", "adaln"])
+def test_each_mode_outputs_a_velocity_and_ignores_padded_context(conditioning):
+    head = tiny_head(conditioning)
+    if conditioning == "adaln":  # zero-init makes a fresh adaln head ignore its condition: act as if trained
+        for m in [b.modulation for b in head.blocks] + [head.final_modulation]:
+            torch.nn.init.normal_(m.weight, std=0.1)
+    z, mask, state, x_t, t = inputs()
+    v = head.velocity(head.encode_context(z, mask, state), x_t, t)
+    assert v.shape == (2, 10, 7)
+    z2 = z.clone()
+    z2[1, 8:] = 1e3  # garbage in padded slots must not leak
+    assert torch.allclose(head.velocity(head.encode_context(z2, mask, state), x_t, t), v, atol=1e-5)
+    z3 = z.clone()
+    z3[1, :8] += 1.0  # but real tokens must matter
+    assert not torch.allclose(head.velocity(head.encode_context(z3, mask, state), x_t, t)[1], v[1], atol=1e-4)
+
+
+def test_without_mask_padded_tokens_do_influence_the_output():
+    """The authors' unmasked layout (mask_padding=False) lets padding leak: the fix is observable."""
+    head = tiny_head()
+    z, _, state, x_t, t = inputs()
+    v = head.velocity(head.encode_context(z, None, state), x_t, t)
+    z2 = z.clone()
+    z2[1, 8:] = 10.0
+    assert not torch.allclose(head.velocity(head.encode_context(z2, None, state), x_t, t)[1], v[1], atol=1e-4)
+
+
+def test_adaln_zero_init_is_applied():
+    head = tiny_head("adaln")
+    for blk in head.blocks:
+        assert torch.count_nonzero(blk.modulation.weight) == 0
+    x = torch.randn(2, 10, 32)
+    assert torch.equal(head.blocks[0](x, torch.randn(2, 32)), x)  # gates are 0: every block is the identity
+
+
+def test_sequence_longer_than_position_table_is_refused():
+    head = ActionHead(action_dim=7, state_dim=8, context_dim=24, chunk_size=10, hidden_size=32, depth=1,
+                      num_heads=4, max_len=16)
+    with pytest.raises(ValueError, match="max_len"):
+        head.encode_context(torch.randn(1, 12, 24), None, torch.randn(1, 8))
+
+
+def test_invalid_head_shapes_are_refused():
+    with pytest.raises(ValueError, match="divisible"):
+        ActionHead(**DIMS, hidden_size=30, depth=1, num_heads=4)
+    with pytest.raises(ValueError, match="conditioning"):
+        ActionHead(**DIMS, hidden_size=32, depth=1, num_heads=4, conditioning="film")

@@ -1,0 +1,71 @@
+import pytest
+import torch
+
+from lerobot_policy_simvla import flow_matching as fm
+from lerobot_policy_simvla.action_head import time_embedding
+
+
+def test_interpolation_endpoints_and_target():
+    x, eps = torch.randn(4, 10, 7), torch.randn(4, 10, 7)
+    assert torch.allclose(fm.interpolate(x, eps, torch.zeros(4)), x)
+    assert torch.allclose(fm.interpolate(x, eps, torch.ones(4)), eps)
+    t = torch.rand(4)
+    x_t, u = fm.interpolate(x, eps, t), fm.target_velocity(x, eps)
+    assert torch.allclose(u, eps - x)
+    assert torch.allclose(x_t - t.view(-1, 1, 1) * u, x, atol=1e-6)  # data recovered from x_t and the velocity
+
+
+@pytest.mark.parametrize("steps", [1, 3, 10])
+def test_euler_integrates_a_constant_field_exactly(steps):
+    x, eps = torch.randn(2, 10, 7), torch.randn(2, 10, 7)
+    calls = []
+
+    def velocity(x_t, t):
+        calls.append(t.clone())
+        return eps - x
+
+    out = fm.euler_integrate(velocity, eps.clone(), steps)
+    assert torch.allclose(out, x, atol=1e-5)
+    assert len(calls) == steps
+    assert torch.allclose(torch.stack([c[0] for c in calls]), torch.linspace(1, 1 / steps, steps))
+
+
+def test_euler_rejects_zero_steps():
+    with pytest.raises(ValueError, match="num_steps"):
+        fm.euler_integrate(lambda x, t: x, torch.zeros(1, 2, 3), 0)
+
+
+def test_time_sampling_is_beta_1_5_scaled_and_seedable():
+    t = fm.sample_time(200_000, generator=torch.Generator().manual_seed(0))
+    assert t.min() >= 0.001 and t.max() <= 1.0
+    assert abs(t.mean().item() - (0.6 * 0.999 + 0.001)) < 0.005  # E[Beta(1.5, 1)] = 0.6
+    assert abs((t < 0.5).float().mean().item() - 0.5 ** 1.5) < 0.01  # CDF of Beta(a, 1) is u^a
+    a = fm.sample_time(5, generator=torch.Generator().manual_seed(1))
+    b = fm.sample_time(5, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(a, b)
+
+
+def test_masked_mse_ignores_padded_steps():
+    pred, target = torch.randn(3, 10, 7), torch.randn(3, 10, 7)
+    is_pad = torch.zeros(3, 10, dtype=torch.bool)
+    is_pad[0, 6:] = True
+    loss = fm.masked_mse(pred, target, is_pad)
+    pred2 = pred.clone()
+    pred2[0, 6:] += 100.0
+    assert torch.allclose(fm.masked_mse(pred2, target, is_pad), loss)
+    valid = ~is_pad
+    assert torch.allclose(loss, ((pred - target) ** 2)[valid].mean())
+    per_sample = fm.masked_mse(pred, target, is_pad, reduction="none")
+    assert per_sample.shape == (3,)
+    assert torch.allclose(per_sample[0], ((pred[0, :6] - target[0, :6]) ** 2).mean())
+    with pytest.raises(ValueError, match="reduction"):
+        fm.masked_mse(pred, target, is_pad, reduction="sum")
+
+
+def test_time_embedding_frequencies():
+    t = torch.tensor([0.0, 0.5])
+    emb = time_embedding(t, 32)
+    assert emb.shape == (2, 32)
+    assert torch.allclose(emb[0, :16], torch.ones(16)) and torch.allclose(emb[0, 16:], torch.zeros(16))
+    freqs = 100.0 ** (-torch.arange(16) / 16)
+    assert torch.allclose(emb[1], torch.cat([(0.5 * freqs).cos(), (0.5 * freqs).sin()]))

@@ -1,0 +1,183 @@
+"""SimVLAPolicy on tiny VLMs of the real architectures (Idefics3/SmolVLM, Florence-2)."""
+
+import copy
+
+import pytest
+import torch
+from conftest import make_batch, make_config
+
+from lerobot_policy_simvla import SimVLAPolicy
+from lerobot_policy_simvla.processor_simvla import make_simvla_pre_post_processors
+
+
+@pytest.fixture
+def policy(tiny_smolvlm):
+    torch.manual_seed(0)
+    return SimVLAPolicy(make_config(tiny_smolvlm)).eval()
+
+
+def count_vlm_calls(policy):
+    calls = []
+    original = policy.vlm.encode
+
+    def counting(*a, **k):
+        calls.append(1)
+        return original(*a, **k)
+
+    policy.vlm.encode = counting
+    return calls
+
+
+def test_vlm_runs_once_per_chunk_and_queue_replans_every_n_action_steps(policy):
+    calls = count_vlm_calls(policy)
+    batch = make_batch()
+    noise = torch.randn(2, 10, 7)
+    chunk = policy.predict_action_chunk(batch, noise=noise)
+    assert chunk.shape == (2, 10, 7) and len(calls) == 1  # one VLM pass for 10 Euler steps
+    policy.reset()
+    executed = [policy.select_action(batch, noise=noise) for _ in range(policy.config.n_action_steps)]
+    assert len(calls) == 2  # first select_action planned, the next 4 were served from the queue
+    assert torch.allclose(torch.stack(executed, 1), chunk[:, : policy.config.n_action_steps], atol=1e-6)
+    policy.select_action(batch, noise=noise)
+    assert len(calls) == 3  # queue exhausted: re-plan
+
+
+def test_reset_clears_the_queue(policy):
+    batch = make_batch()
+    first = policy.select_action(batch, noise=torch.zeros(2, 10, 7))
+    policy.reset()
+    other = policy.select_action(batch, noise=torch.ones(2, 10, 7))
+    assert not torch.allclose(first, other)  # a fresh plan, not the previous episode's queued action
+
+
+def test_batch_is_not_mutated(policy):
+    batch = make_batch()
+    before = copy.deepcopy(batch)
+    policy.train()
+    policy.forward(batch)
+    policy.eval()
+    policy.select_action(batch)
+    policy.predict_action_chunk(batch)
+    assert batch.keys() == before.keys()
+    for k, v in before.items():
+        assert torch.equal(batch[k], v) if isinstance(v, torch.Tensor) else batch[k] == v
+
+
+def test_forward_reduction_none_and_uses_the_padding_mask(policy):
+    """policy.eval() turns dropout off, so with the same seed both passes draw identical noise and t."""
+    batch = make_batch(batch_size=2)
+    torch.manual_seed(1)
+    per_sample, _ = policy.forward(batch, reduction="none")
+    torch.manual_seed(1)
+    mean, _ = policy.forward(batch)
+    assert per_sample.shape == (2,) and torch.allclose(per_sample.mean(), mean)
+    padded = dict(batch, action_is_pad=batch["action_is_pad"].clone())
+    padded["action_is_pad"][1, 5:] = True
+    torch.manual_seed(1)
+    per_sample_padded, _ = policy.forward(padded, reduction="none")
+    assert torch.allclose(per_sample_padded[0], per_sample[0])
+    assert not torch.allclose(per_sample_padded[1], per_sample[1])
+
+
+def test_noise_seed_makes_episodes_reproducible(tiny_smolvlm):
+    policy = SimVLAPolicy(make_config(tiny_smolvlm, noise_seed=7)).eval()
+    batch = make_batch()
+    torch.manual_seed(0)
+    a = policy.predict_action_chunk(batch)
+    policy.reset()
+    torch.manual_seed(123)  # the global RNG no longer matters
+    b = policy.predict_action_chunk(batch)
+    assert torch.equal(a, b)
+
+
+def test_save_and_from_pretrained_give_identical_actions(policy, tmp_path, tiny_smolvlm):
+    policy.save_pretrained(tmp_path / "ckpt")
+    assert (tmp_path / "ckpt" / "vlm" / "config.json").is_file()
+    assert (tmp_path / "ckpt" / "vlm" / "tokenizer.json").is_file()
+    loaded = SimVLAPolicy.from_pretrained(tmp_path / "ckpt")
+    batch, noise = make_batch(), torch.randn(2, 10, 7)
+    assert torch.equal(policy.predict_action_chunk(batch, noise=noise), loaded.predict_action_chunk(batch, noise=noise))
+    assert not loaded.training
+
+
+def test_pretrained_vlm_weights_are_loaded(tiny_smolvlm):
+    from transformers import AutoModel
+
+    reference = AutoModel.from_pretrained(tiny_smolvlm).state_dict()
+    loaded = SimVLAPolicy(make_config(tiny_smolvlm, load_vlm_weights=True)).vlm.model.state_dict()
+    random = SimVLAPolicy(make_config(tiny_smolvlm, load_vlm_weights=False)).vlm.model.state_dict()
+    key = "text_model.layers.0.self_attn.q_proj.weight"
+    assert torch.equal(loaded[key], reference[key])
+    assert not torch.equal(random[key], reference[key])
+
+
+def test_optimizer_groups_give_the_vlm_a_tenth_of_the_lr(policy):
+    groups = policy.get_optim_params()
+    vlm_ids = {id(p) for p in policy.vlm.parameters()}
+    assert all(id(p) not in vlm_ids for p in groups[0]["params"])
+    assert {id(p) for p in groups[1]["params"]} == vlm_ids
+    assert groups[1]["lr"] == pytest.approx(2e-4 * 0.1)
+    n = sum(p.numel() for g in groups for p in g["params"])
+    assert n == sum(p.numel() for p in policy.parameters())
+
+
+def test_freeze_vlm(tiny_smolvlm):
+    policy = SimVLAPolicy(make_config(tiny_smolvlm, freeze_vlm=True)).train()
+    loss, _ = policy.forward(make_batch())
+    loss.backward()
+    assert all(p.grad is None for p in policy.vlm.parameters())
+    assert any(p.grad is not None for p in policy.head.parameters())
+    assert len(policy.get_optim_params()) == 1
+
+
+def test_vlm_freeze_steps_trains_only_action_encoder_decoder_first(tiny_smolvlm):
+    policy = SimVLAPolicy(make_config(tiny_smolvlm, vlm_freeze_steps=1)).train()
+    policy.forward(make_batch())[0].backward()
+    trained = {n for n, p in policy.named_parameters() if p.grad is not None}
+    assert trained and all(n.startswith(("head.action_encoder.", "head.action_decoder.")) for n in trained)
+    policy.zero_grad(set_to_none=True)  # one training step done: the warm-up is over
+    policy.forward(make_batch())[0].backward()
+    assert all(p.grad is not None for n, p in policy.named_parameters() if n.startswith("vlm."))
+
+
+@pytest.mark.parametrize("conditioning", ["concat", "cross_attention", "adaln"])
+def test_florence2_backbone_trains_one_step(tiny_florence2, conditioning):
+    policy = SimVLAPolicy(make_config(tiny_florence2, conditioning=conditioning)).train()
+    opt = torch.optim.AdamW(policy.get_optim_params(), lr=1e-3)
+    before = {n: p.detach().clone() for n, p in policy.named_parameters()}
+    loss, info = policy.forward(make_batch())
+    loss.backward()
+    opt.step()
+    assert torch.isfinite(loss) and info["loss"] > 0
+    changed = {n for n, p in policy.named_parameters() if not torch.equal(before[n], p)}
+    assert any(n.startswith("vlm.vision_tower") for n in changed) and any(n.startswith("vlm.encoder") for n in changed)
+    assert any(n.startswith("head.") for n in changed)
+
+
+def test_text_padding_is_masked_in_the_vlm(policy, tiny_smolvlm):
+    """With mask_padding (the fix) the fused tokens of real text do not depend on pad positions."""
+    batch = make_batch()
+    images = policy._prepare_images(batch, 2)
+    ids, mask = policy._tokenize(batch["task"], 2, "cpu")
+    ids2 = ids.clone()
+    ids2[~mask] = 5  # different pad ids
+    z, _ = policy.vlm.encode(images, torch.ones(2, 2, dtype=torch.bool), ids, mask)
+    z2, _ = policy.vlm.encode(images, torch.ones(2, 2, dtype=torch.bool), ids2, mask)
+    n_img = z.shape[1] - ids.shape[1]
+    real = torch.cat([torch.ones(2, n_img, dtype=torch.bool), mask], 1)
+    assert torch.allclose(z[real], z2[real], atol=1e-5)
+
+
+def test_processors_normalize_and_unnormalize(policy):
+    stats = {"observation.state": {"mean": torch.full((8,), 2.0), "std": torch.full((8,), 4.0)},
+             "action": {"mean": torch.full((7,), 1.0), "std": torch.full((7,), 0.5)}}
+    pre, post = make_simvla_pre_post_processors(policy.config, stats)
+    names = [s.__class__.__name__ for s in pre.steps]
+    assert names == ["RenameObservationsProcessorStep", "AddBatchDimensionProcessorStep", "DeviceProcessorStep",
+                     "NormalizerProcessorStep"]
+    batch = make_batch()
+    out = pre(dict(batch))
+    assert torch.allclose(out["observation.state"], (batch["observation.state"] - 2.0) / 4.0, atol=1e-6)
+    assert torch.allclose(out["action"], (batch["action"] - 1.0) / 0.5, atol=1e-6)
+    assert out["task"] == batch["task"]
+    assert torch.allclose(post(torch.zeros(2, 7)), torch.ones(2, 7))

@@ -1,0 +1,79 @@
+"""The real `lerobot-train` CLI on a LeRobot v3 dataset written to disk, offline."""
+
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+from conftest import BIN, make_batch, run_cli, tiny_policy_flags, write_dataset
+
+from lerobot_policy_simvla import SimVLAPolicy
+
+STEP_LOSS = re.compile(r"step:(\d+) .*?loss:([0-9.]+)")
+
+
+def train_flags(dataset: Path, vlm: Path, out: Path, steps: int, **extra) -> list[str]:
+    flags = ["--policy.type=simvla", "--dataset.repo_id=local/tiny", f"--dataset.root={dataset}",
+             *tiny_policy_flags(vlm), f"--steps={steps}", "--batch_size=4", "--num_workers=0",
+             "--wandb.enable=false", f"--output_dir={out}", "--log_freq=1"]
+    return flags + [f"--{k}={v}" for k, v in extra.items()]
+
+
+def losses(log: str) -> dict[int, str]:
+    return {int(s): loss for s, loss in STEP_LOSS.findall(log)}
+
+
+def test_train_checkpoint_load_and_identical_actions(tiny_dataset, tiny_smolvlm, tmp_path):
+    proc = run_cli("lerobot-train", *train_flags(tiny_dataset, tiny_smolvlm, tmp_path / "run", 4, save_freq=4))
+    assert len(losses(proc.stdout + proc.stderr)) == 4
+    ckpt = tmp_path / "run" / "checkpoints" / "last" / "pretrained_model"
+    for name in ["config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json",
+                 "vlm/config.json", "vlm/tokenizer.json"]:
+        assert (ckpt / name).is_file(), name
+    a, b = SimVLAPolicy.from_pretrained(ckpt), SimVLAPolicy.from_pretrained(ckpt)
+    assert int(a.train_steps) == 4
+    batch = make_batch()
+    torch.manual_seed(0)
+    act_a = a.select_action(batch)
+    torch.manual_seed(0)
+    act_b = b.select_action(batch)
+    assert torch.equal(act_a, act_b)
+
+
+def test_killed_run_resumes_on_the_same_loss_trajectory(tiny_dataset, tiny_smolvlm, tmp_path):
+    steps = 60
+    full = run_cli("lerobot-train", *train_flags(tiny_dataset, tiny_smolvlm, tmp_path / "full", steps, save_freq=5))
+    reference = losses(full.stdout + full.stderr)
+    assert len(reference) == steps
+
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([str(BIN / "lerobot-train"), *train_flags(tiny_dataset, tiny_smolvlm, out, steps,
+                                                                         save_freq=5)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    last = out / "checkpoints" / "last"
+    deadline = time.time() + 600
+    while not last.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    killed_at = int(last.resolve().name)
+    assert killed_at < steps, "the run finished before it could be killed"
+    resumed = run_cli("lerobot-train", f"--config_path={last}/pretrained_model/train_config.json", "--resume=true")
+    after = losses(resumed.stdout + resumed.stderr)
+    assert min(after) == killed_at + 1 and max(after) == steps
+    assert after == {s: reference[s] for s in after}  # same data order, noise, t and dropout per step
+
+
+def test_overfits_a_handful_of_frames(tiny_smolvlm, tmp_path):
+    dataset = write_dataset(tmp_path / "few", episodes=1, length=8)
+    flags = train_flags(dataset, tiny_smolvlm, tmp_path / "run", 400, save_checkpoint="false", log_freq=50,
+                        batch_size=8)
+    flags = [f for f in flags if f not in ("--policy.head_hidden_size=32", "--batch_size=4", "--log_freq=1")]
+    flags += ["--policy.head_hidden_size=64", "--policy.head_dropout=0", "--policy.optimizer_lr=1e-3"]
+    proc = run_cli("lerobot-train", *flags)
+    curve = {s: float(v) for s, v in losses(proc.stdout + proc.stderr).items()}
+    print("loss curve", curve, file=sys.stderr)
+    assert curve[400] < curve[50] / 5, curve

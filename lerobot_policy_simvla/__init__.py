@@ -1,5 +1,6 @@
 """SimVLA as a LeRobot policy plugin. Importing registers the `simvla` policy type."""
 
+from . import envs  # noqa: F401  registers the env types dataset_replay and libero_pro
 from .configuration_simvla import SimVLAConfig
 from .modeling_simvla import SimVLAPolicy
 from .processor_simvla import make_simvla_pre_post_processors

@@ -28,6 +28,7 @@ class SimVLAConfig(PreTrainedConfig):
     state_key: str = "observation.state"  # proprio s_t; multi-key robots: see keys.py (merge tool)
     # Galaxea-style "中文@English" tasks: keep segment [task_segment] of task.split("@"); None = whole text.
     task_segment: int | None = None
+    default_task: str | None = None  # instruction for envs that give none (e.g. PushT); None = empty is an error
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
             "VISUAL": NormalizationMode.IDENTITY,  # images use image_mean/std inside the policy

@@ -197,8 +197,11 @@ class SimVLAPolicy(PreTrainedPolicy):
         """Tokenised once per distinct instruction (cached); truncation is logged once per instruction."""
         if task not in self._token_cache:
             text = task if self.config.task_segment is None else task.split("@")[self.config.task_segment]
+            if not text.strip() and self.config.default_task:
+                text = self.config.default_task
             if not text.strip():
-                raise ValueError(f"empty instruction (task={task!r}); SimVLA is language-conditioned")
+                raise ValueError(f"empty instruction (task={task!r}); SimVLA is language-conditioned: give the "
+                                 "dataset/env an instruction or set --policy.default_task")
             n = self.config.tokenizer_max_length
             full = self.tokenizer(text)["input_ids"]
             if len(full) > n:
@@ -227,6 +230,32 @@ class SimVLAPolicy(PreTrainedPolicy):
         vlm_dir = Path(save_directory) / VLM_SUBDIR
         self.vlm_config.save_pretrained(vlm_dir)
         self.tokenizer.save_pretrained(vlm_dir, legacy_format=False)
+
+    def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
+        """LeRobot's card plus what a SimVLA user needs: backbone, head, chunking, how to evaluate."""
+        card = super().generate_model_card(dataset_repo_id, model_type, license, tags, cfg=cfg, dataset_meta=dataset_meta)
+        c = self.config
+        head_params = sum(p.numel() for p in self.head.parameters())
+        repo = c.repo_id or "<this repo>"
+        card.text += f"""
+## SimVLA
+
+[SimVLA](https://arxiv.org/abs/2602.18224) via [lerobot_policy_simvla](https://pypi.org/project/lerobot_policy_simvla/)
+(`pip install lerobot_policy_simvla`).
+
+| | |
+|---|---|
+| VLM backbone | `{c.vlm_model_name}` ({self.vlm_config.model_type}), images {c.image_size} px, cameras {c.cameras} |
+| action head | {c.conditioning}, hidden {c.hidden_size}, depth {c.depth}, heads {c.num_heads} ({head_params / 1e6:.1f} M params) |
+| chunking | H = {c.chunk_size}, {c.n_action_steps} actions executed per plan, {c.num_inference_steps} Euler steps |
+| normalization | {dict((k, v.value) for k, v in c.normalization_mapping.items())} (stats inside the processors) |
+| training data | `{dataset_repo_id}` |
+
+Evaluate: `lerobot-eval --policy.path={repo} --env.type=libero --env.task=libero_spatial --eval.n_episodes=50`
+(LIBERO example; use the env this policy was trained for).
+Fine-tune: `lerobot-train --policy.path={repo} --dataset.repo_id=<dataset> --policy.push_to_hub=false`.
+"""
+        return card
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config: SimVLAConfig | None = None, strict: bool = True,
@@ -263,6 +292,7 @@ def load_config(path: Path) -> SimVLAConfig:
 
 
 def load_weights(policy: torch.nn.Module, file: Path, strict: bool = True) -> None:
+    """Load model.safetensors, turning every way it can fail into an error that names the problem."""
     if not file.is_file():
         raise FileNotFoundError(f"weights file {file} not found")
     try:
@@ -271,8 +301,12 @@ def load_weights(policy: torch.nn.Module, file: Path, strict: bool = True) -> No
         raise ValueError(f"{file} is truncated or corrupt ({e}); re-download or re-save the checkpoint") from e
     except RuntimeError as e:  # size mismatches
         raise ValueError(f"weights in {file} do not fit this model's shapes: {e}") from e
+    check_keys(missing, unexpected, str(file), strict)
+
+
+def check_keys(missing, unexpected, source: str, strict: bool = True) -> None:
     if missing or unexpected:
-        msg = (f"{file}: {len(missing)} missing keys {sorted(missing)[:10]}, {len(unexpected)} unexpected keys "
+        msg = (f"{source}: {len(missing)} missing keys {sorted(missing)[:10]}, {len(unexpected)} unexpected keys "
                f"{sorted(unexpected)[:10]}")
         if strict:
             raise ValueError(msg + " — the checkpoint does not match this config (pass strict=False to load anyway)")

@@ -104,3 +104,13 @@ def make_batch(batch_size: int = 2, chunk: int = 10, seed: int = 0, size: int = 
         "action": torch.randn(batch_size, chunk, 7, generator=g),
         "action_is_pad": torch.zeros(batch_size, chunk, dtype=torch.bool),
     }
+
+
+@pytest.fixture(scope="session")
+def trained_checkpoint(tiny_dataset, tiny_smolvlm, tmp_path_factory) -> Path:
+    """A `pretrained_model/` written by the real lerobot-train (2 steps)."""
+    out = tmp_path_factory.mktemp("trained") / "run"
+    run_cli("lerobot-train", "--policy.type=simvla", "--dataset.repo_id=local/tiny", f"--dataset.root={tiny_dataset}",
+            *tiny_policy_flags(tiny_smolvlm), "--steps=2", "--batch_size=2", "--num_workers=0",
+            "--wandb.enable=false", f"--output_dir={out}")
+    return out / "checkpoints" / "last" / "pretrained_model"

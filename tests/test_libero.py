@@ -32,7 +32,10 @@ TASK0 = "pick up the black bowl between the plate and the ramekin and place it o
 # lerobot 0.6.1 (the policy config re-reads every `--policy.*` flag and rejects it), but any
 # `--<x>.discover_packages_path` flag is honoured. The env flag is only needed until the package
 # `__init__` imports `lerobot_policy_simvla.envs`.
-PLUGIN_FLAGS = ["--discover_packages_path=simvla_test_replay", "--env.discover_packages_path=lerobot_policy_simvla.envs"]
+PLUGIN_FLAGS = [
+    "--discover_packages_path=simvla_test_replay",
+    "--env.discover_packages_path=lerobot_policy_simvla.envs",
+]
 
 
 def _bddl_language(path: Path) -> str:
@@ -103,7 +106,7 @@ def test_offline_links_the_asset_wheels_into_home(fresh_home):
     assets = prepare_offline_libero()
     assert assets == fresh_home / ".cache" / "libero" / "assets"
     assert assets.is_symlink()
-    assert all((assets / sub / ".").is_dir() for sub in ("scenes", "stable_scanned_objects", "turbosquid_objects"))
+    assert all((assets / sub).is_dir() for sub in ("scenes", "stable_scanned_objects", "turbosquid_objects"))
     assert prepare_offline_libero() == assets and assets.is_symlink()  # idempotent
 
 
@@ -144,7 +147,7 @@ def test_recorded_demos_read_back(demos):
     assert len(attempts) == 2 and all(": success in " in line for line in attempts), stdout
 
     dataset = LeRobotDataset(REPO_ID, root=root)
-    assert dataset.meta.info["codebase_version"] == "v3.0"
+    assert dataset.meta.info.codebase_version == "v3.0"
     assert dataset.num_episodes == 2
     assert dataset.meta.video_keys == ["observation.images.image", "observation.images.image2"]
     lengths = [dataset.meta.episodes[i]["length"] for i in range(2)]

@@ -59,7 +59,6 @@ def record_demos(
     width: int = 256,
     repo_id: str = DEFAULT_REPO_ID,
     max_failures: int = 2,
-    log=print,
 ) -> list[EpisodeResult]:
     """Write `episodes` successful expert demos to a new dataset at `root`; returns every attempt.
 
@@ -68,7 +67,7 @@ def record_demos(
     """
     root = Path(root)
     if root.exists():
-        raise FileExistsError(f"{root} already exists; pass a new --root (LeRobotDataset.create needs a fresh folder)")
+        raise FileExistsError(f"{root} already exists: pass a new --root (LeRobotDataset.create needs a new folder)")
     prepare_offline_libero()
     # Imported here: these pull in torch, LIBERO and MuJoCo, and need the set-up above first.
     import torch
@@ -123,9 +122,10 @@ def record_demos(
             results.append(EpisodeResult(len(results), init_state, frames, success, time.monotonic() - start))
             kept = sum(r.success for r in results)
             r = results[-1]
-            log(
+            print(
                 f"[record] attempt {r.attempt} (init state {r.init_state}): {'success' if success else 'FAILED'} "
-                f"in {r.frames} steps, {r.seconds:.1f}s, expert phase '{expert.phase}' -> {kept}/{episodes} kept"
+                f"in {r.frames} steps, {r.seconds:.1f}s, expert phase '{expert.phase}' -> {kept}/{episodes} kept",
+                flush=True,
             )
             failures = len(results) - kept
             if failures > max_failures:

@@ -16,11 +16,13 @@ def save_replay_checkpoint(dataset_root: str | Path, repo_id: str, episode: int,
     """Save a checkpoint replaying `episode`'s actions to `out_dir`; returns the number of steps."""
     dataset = LeRobotDataset(repo_id, root=dataset_root, episodes=[episode])
     actions = torch.stack([torch.as_tensor(a) for a in dataset.hf_dataset["action"]])
-    input_features = {
-        key: PolicyFeature(FeatureType.VISUAL, tuple(dataset.meta.features[key]["shape"][i] for i in (2, 0, 1)))
+    features = dataset.meta.features
+    input_features = {  # cameras are stored (H, W, C); policies see (C, H, W)
+        key: PolicyFeature(FeatureType.VISUAL, tuple(features[key]["shape"][i] for i in (2, 0, 1)))
         for key in dataset.meta.camera_keys
     }
-    input_features["observation.state"] = PolicyFeature(FeatureType.STATE, (dataset.meta.features["observation.state"]["shape"][0],))
+    state_shape = tuple(features["observation.state"]["shape"])
+    input_features["observation.state"] = PolicyFeature(FeatureType.STATE, state_shape)
     config = ReplayConfig(
         device="cpu",
         push_to_hub=False,

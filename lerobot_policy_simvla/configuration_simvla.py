@@ -26,6 +26,8 @@ class SimVLAConfig(PreTrainedConfig):
     # Cameras in the order the VLM sees them; None = every VISUAL input feature in input order.
     camera_keys: list[str] | None = None
     state_key: str = "observation.state"  # proprio s_t; multi-key robots: see keys.py (merge tool)
+    # [[key, dim], ...] of a merged action (simvla-merge-keys); read from the dataset when training on one.
+    action_layout: list[tuple[str, int]] | None = None
     # Galaxea-style "中文@English" tasks: keep segment [task_segment] of task.split("@"); None = whole text.
     task_segment: int | None = None
     default_task: str | None = None  # instruction for envs that give none (e.g. PushT); None = empty is an error
@@ -153,6 +155,8 @@ class SimVLAConfig(PreTrainedConfig):
         if "action" not in self.output_features:
             raise ValueError(f"SimVLA predicts the feature 'action'; output features are {list(self.output_features)}."
                              " Merge per-key actions with `simvla-merge-keys`")
+        if self.action_layout is not None and sum(d for _, d in self.action_layout) != self.action_dim:
+            raise ValueError(f"action_layout {self.action_layout} does not add up to the action dim {self.action_dim}")
         for key in [self.state_key, "action"]:
             ft = {**self.input_features, **self.output_features}[key]
             if len(ft.shape) != 1:

@@ -15,6 +15,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 from huggingface_hub import snapshot_download
+from lerobot.configs import FeatureType
 from lerobot.policies.pretrained import PreTrainedPolicy
 from safetensors import SafetensorError
 from safetensors.torch import load_model
@@ -23,6 +24,7 @@ from torch import Tensor
 from . import flow_matching as fm
 from .action_head import ActionHead
 from .configuration_simvla import SimVLAConfig
+from .keys import load_layout, split
 from .vlm import load_backbone, load_tokenizer
 
 VLM_SUBDIR = "vlm"  # VLM config + tokenizer inside every checkpoint
@@ -33,10 +35,14 @@ class SimVLAPolicy(PreTrainedPolicy):
     config_class = SimVLAConfig
     name = "simvla"
 
-    def __init__(self, config: SimVLAConfig, vlm_dir: str | Path | None = None, **kwargs):
+    def __init__(self, config: SimVLAConfig, vlm_dir: str | Path | None = None, dataset_meta=None, **kwargs):
         """`vlm_dir`: a checkpoint's vlm/ folder; the architecture comes from there and the weights from
-        the checkpoint, so nothing is downloaded. Without it, `config.vlm_model_name` is loaded."""
+        the checkpoint, so nothing is downloaded. Without it, `config.vlm_model_name` is loaded.
+        `dataset_meta` (passed by lerobot-train): a merged dataset's key layout is recorded in the config."""
         super().__init__(config)
+        layout = load_layout(dataset_meta.root) if dataset_meta is not None and config.action_layout is None else None
+        if layout is not None:
+            config.action_layout = [list(kd) for kd in layout["action"]]
         config.validate_features()
         source = vlm_dir or config.vlm_model_name
         self.vlm, self.vlm_config = load_backbone(source, load_weights=config.load_vlm_weights and vlm_dir is None)
@@ -141,6 +147,10 @@ class SimVLAPolicy(PreTrainedPolicy):
             self._noise_generator = torch.Generator(device=device).manual_seed(self.config.noise_seed)
         return self._noise_generator
 
+    def split_action(self, action: Tensor) -> dict[str, Tensor]:
+        """(…, action_dim) → {dataset action key: (…, dim)} for a policy trained on a merged dataset."""
+        return split(action, self.config.action_layout or [("action", self.config.action_dim)])
+
     # --- observation → context -----------------------------------------------------------------------
     def _encode(self, batch: dict[str, Tensor]):
         state = batch[self.config.state_key] if self.config.state_key in batch else None
@@ -162,6 +172,12 @@ class SimVLAPolicy(PreTrainedPolicy):
         return self.head.encode_context(z, z_mask, state)
 
     def _prepare_images(self, batch, batch_size: int) -> Tensor:
+        known = {k for k, ft in self.config.input_features.items() if ft.type is FeatureType.VISUAL}
+        unknown = sorted(k for k in batch if k.startswith("observation.image") and not k.endswith("_is_pad")
+                         and k not in known)
+        if unknown:
+            raise KeyError(f"unknown camera(s) {unknown}: this policy was trained with {sorted(known)}. Map names "
+                           "with --rename_map='{\"<env key>\": \"<policy key>\"}' or drop the extra camera")
         views = []
         for cam in self.config.cameras:
             if cam not in batch:

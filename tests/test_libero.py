@@ -28,14 +28,10 @@ REPO_ID = "local/libero_spatial_t0_scripted"
 TASK0_BDDL = "pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate.bddl"
 # LeRobot's instruction for libero_spatial task 0 (derived from the bddl file name).
 TASK0 = "pick up the black bowl between the plate and the ramekin and place it on the plate"
-# Plugins for lerobot-eval. `--policy.discover_packages_path` cannot be used next to `--policy.path` in
-# lerobot 0.6.1 (the policy config re-reads every `--policy.*` flag and rejects it), but any
-# `--<x>.discover_packages_path` flag is honoured. The env flag is only needed until the package
-# `__init__` imports `lerobot_policy_simvla.envs`.
-PLUGIN_FLAGS = [
-    "--discover_packages_path=simvla_test_replay",
-    "--env.discover_packages_path=lerobot_policy_simvla.envs",
-]
+# Loads the test replay policy into lerobot-eval (`libero_pro` itself comes with the installed package).
+# `--policy.discover_packages_path` cannot be used next to `--policy.path` in lerobot 0.6.1 (the policy
+# config re-reads every `--policy.*` flag and rejects it), but any `--<x>.discover_packages_path` works.
+PLUGIN_FLAGS = ["--discover_packages_path=simvla_test_replay"]
 
 
 def _bddl_language(path: Path) -> str:

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.utils.checkpoint import checkpoint
 
 CONDITIONING_MODES = ("concat", "cross_attention", "adaln")
 
@@ -140,7 +141,13 @@ class ActionHead(nn.Module):
             self.blocks = nn.ModuleList(Block(hidden_size, num_heads, mlp_ratio, dropout, cross) for _ in range(depth))
             self.norm = nn.LayerNorm(hidden_size)
         self.action_decoder = nn.Linear(hidden_size, action_dim)
+        self.gradient_checkpointing = False  # recompute block activations in backward: less memory, same math
         self._init_weights()
+
+    def _run(self, block, *args, **kwargs):
+        if self.gradient_checkpointing and self.training and torch.is_grad_enabled():
+            return checkpoint(block, *args, use_reentrant=False, **kwargs)
+        return block(*args, **kwargs)
 
     def _init_weights(self):
         for m in self.modules():
@@ -175,7 +182,7 @@ class ActionHead(nn.Module):
         if self.uses_prefix_cache:  # context stream never sees the actions: run it through the blocks once
             ctx.layer_kv, h = [], tokens
             for blk in self.blocks:
-                h, kv = blk(h, key_mask=z_mask)
+                h, kv = self._run(blk, h, key_mask=z_mask)
                 ctx.layer_kv.append(kv)
         return ctx
 
@@ -187,7 +194,7 @@ class ActionHead(nn.Module):
             cond = ctx.cond + self.time_mlp(temb)
             x = self.action_encoder(x_t) + self.pos_emb[:, :h]
             for blk in self.blocks:
-                x = blk(x, cond)
+                x = self._run(blk, x, cond)
             shift, scale = self.final_modulation(F.silu(cond))[:, None].chunk(2, dim=-1)
             return self.action_decoder(self.norm(x) * (1 + scale) + shift)
         per_token = torch.cat([x_t, ctx.state[:, None].expand(b, h, -1).to(x_t.dtype),
@@ -195,15 +202,15 @@ class ActionHead(nn.Module):
         x = self.action_encoder(per_token) + self.pos_emb[:, :h]
         if self.conditioning == "cross_attention":
             for blk in self.blocks:
-                x = blk(x, context=ctx.tokens, context_mask=ctx.mask)[0]
+                x = self._run(blk, x, context=ctx.tokens, context_mask=ctx.mask)[0]
         elif self.uses_prefix_cache:
             mask = None if ctx.mask is None else torch.cat([ctx.mask.new_ones(b, h), ctx.mask], dim=1)
             for blk, kv in zip(self.blocks, ctx.layer_kv, strict=True):
-                x = blk(x, key_mask=mask, extra_kv=kv)[0]
+                x = self._run(blk, x, key_mask=mask, extra_kv=kv)[0]
         else:
             x = torch.cat([x, ctx.tokens], dim=1)
             mask = None if ctx.mask is None else torch.cat([ctx.mask.new_ones(b, h), ctx.mask], dim=1)
             for blk in self.blocks:
-                x = blk(x, key_mask=mask)[0]
+                x = self._run(blk, x, key_mask=mask)[0]
             x = x[:, :h]
         return self.action_decoder(self.norm(x))

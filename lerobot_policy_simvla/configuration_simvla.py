@@ -90,6 +90,7 @@ class SimVLAConfig(PreTrainedConfig):
     # --- speed / memory (same math) ------------------------------------------------------------------
     inference_autocast_bf16: bool = False  # bf16 autocast in predict_action_chunk (within bf16 tolerance)
     compile_head: bool = False  # torch.compile the head's velocity function
+    gradient_checkpointing: bool = False  # recompute VLM and head activations in backward: less memory
 
     def __post_init__(self):
         super().__post_init__()

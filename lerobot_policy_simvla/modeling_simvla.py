@@ -61,6 +61,9 @@ class SimVLAPolicy(PreTrainedPolicy):
         self.register_buffer("train_steps", torch.zeros((), dtype=torch.long))
         if config.freeze_vlm:
             self.vlm.requires_grad_(False)
+        if config.gradient_checkpointing:
+            self.vlm.enable_gradient_checkpointing()
+            self.head.gradient_checkpointing = True
         self._velocity = torch.compile(self.head.velocity) if config.compile_head else self.head.velocity
         self._token_cache: dict[str, tuple[list[int], list[int]]] = {}
         self.reset()

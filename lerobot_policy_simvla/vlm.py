@@ -8,7 +8,7 @@ from pathlib import Path
 
 import torch
 from torch import nn
-from transformers import AutoConfig, AutoModel, AutoTokenizer, PretrainedConfig
+from transformers import AutoConfig, AutoModel, AutoTokenizer, PretrainedConfig, PreTrainedModel
 
 
 class VLMBackbone(nn.Module):
@@ -38,6 +38,12 @@ class VLMBackbone(nn.Module):
             mask = torch.cat([image_mask.repeat_interleave(tokens_per_view, dim=1), text_mask.bool()], dim=1)
         embeds = torch.cat([views, self.embed_text(input_ids).to(views.dtype)], dim=1)
         return self.fuse(embeds, mask), mask
+
+    def enable_gradient_checkpointing(self) -> None:
+        """Let every Hugging Face sub-model that supports it recompute its layers in backward."""
+        for m in self.modules():
+            if isinstance(m, PreTrainedModel) and m.supports_gradient_checkpointing:
+                m.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
 
     def check_image_size(self, size: int) -> None:
         if size % self.patch_multiple:

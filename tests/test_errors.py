@@ -95,6 +95,18 @@ def test_bad_normalization_stats(tiny_smolvlm, stats, message):
         make_simvla_pre_post_processors(make_config(tiny_smolvlm), stats)
 
 
+def test_quantile_normalization_needs_quantiles(tiny_smolvlm):
+    from lerobot.configs import NormalizationMode
+
+    mapping = {"VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.QUANTILES,
+               "ACTION": NormalizationMode.QUANTILES}
+    config = make_config(tiny_smolvlm, normalization_mapping=mapping)
+    with pytest.raises(ValueError, match="q01"):
+        make_simvla_pre_post_processors(config, STATS)
+    quantiles = {k: {"q01": -torch.ones(v["mean"].shape), "q99": torch.ones(v["mean"].shape)} for k, v in STATS.items()}
+    make_simvla_pre_post_processors(config, quantiles)
+
+
 def test_identity_normalization_needs_no_stats_on_purpose(tiny_smolvlm):
     from lerobot.configs import NormalizationMode
 

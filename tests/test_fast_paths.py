@@ -1,0 +1,96 @@
+"""Inference fast paths keep the math: each flag gives the plain path's actions (bf16 within tolerance)."""
+
+import math
+
+import pytest
+import torch
+from conftest import make_batch, make_config
+
+from lerobot_policy_simvla import SimVLAPolicy
+from lerobot_policy_simvla.action_head import ActionHead
+
+
+def test_observation_only_work_happens_once_per_chunk(tiny_smolvlm):
+    policy = SimVLAPolicy(make_config(tiny_smolvlm, num_inference_steps=10)).eval()
+    counts = {"context_proj": 0, "action_encoder": 0}
+    for name in counts:
+        getattr(policy.head, name).register_forward_hook(lambda *a, n=name: counts.__setitem__(n, counts[n] + 1))
+    policy.predict_action_chunk(make_batch())
+    assert counts == {"context_proj": 1, "action_encoder": 10}
+
+
+def test_bf16_autocast_matches_fp32_within_bf16_tolerance(tiny_smolvlm):
+    torch.manual_seed(0)
+    plain = SimVLAPolicy(make_config(tiny_smolvlm)).eval()
+    fast = SimVLAPolicy(make_config(tiny_smolvlm, inference_autocast_bf16=True)).eval()
+    fast.load_state_dict(plain.state_dict())
+    batch, noise = make_batch(), torch.randn(2, 10, 7)
+    a, b = plain.predict_action_chunk(batch, noise=noise), fast.predict_action_chunk(batch, noise=noise)
+    assert b.dtype == torch.float32
+    assert not torch.equal(a, b)  # it really ran in bf16
+    assert torch.allclose(a, b, atol=0.1, rtol=0.05), (a - b).abs().max()
+
+
+def test_compiled_head_matches_plain(tiny_smolvlm):
+    torch.manual_seed(0)
+    plain = SimVLAPolicy(make_config(tiny_smolvlm)).eval()
+    compiled = SimVLAPolicy(make_config(tiny_smolvlm, compile_head=True)).eval()
+    compiled.load_state_dict(plain.state_dict())
+    batch, noise = make_batch(), torch.randn(2, 10, 7)
+    assert torch.allclose(plain.predict_action_chunk(batch, noise=noise),
+                          compiled.predict_action_chunk(batch, noise=noise), atol=1e-5)
+
+
+def masked_reference(head: ActionHead, z, z_mask, state, x_t, t):
+    """Full [actions | context] sequence with an explicit (S × S) mask: context rows never see actions."""
+    from lerobot_policy_simvla.action_head import time_embedding
+
+    b, h, _ = x_t.shape
+    temb = time_embedding(t, head.time_dim)
+    tokens = torch.cat([x_t, state[:, None].expand(b, h, -1), temb[:, None].expand(b, h, -1)], -1)
+    x = torch.cat([head.action_encoder(tokens), head.context_proj(z)], 1)
+    x = x + head.pos_emb[:, : x.shape[1]]
+    n, length = x.shape[1], z.shape[1]
+    allowed = torch.ones(b, n, n, dtype=torch.bool)
+    allowed[:, h:, :h] = False  # context queries cannot attend action keys
+    allowed &= torch.cat([torch.ones(b, h, dtype=torch.bool), z_mask], 1)[:, None, :]
+    for blk in head.blocks:
+        q, k, v = blk.attn.qkv(blk.norm1(x)).view(b, n, 3, 4, -1).permute(2, 0, 3, 1, 4)
+        scores = (q @ k.transpose(-1, -2)) / math.sqrt(q.shape[-1])
+        att = scores.masked_fill(~allowed[:, None], float("-inf")).softmax(-1) @ v
+        x = x + blk.attn.proj(att.transpose(1, 2).reshape(b, n, -1))
+        x = x + blk.mlp(blk.norm2(x))
+    return head.action_decoder(head.norm(x[:, :h]))
+
+
+def test_prefix_cache_variant_equals_its_masked_full_sequence():
+    torch.manual_seed(0)
+    head = ActionHead(action_dim=7, state_dim=8, context_dim=24, chunk_size=10, hidden_size=32, depth=3, num_heads=4,
+                      context_attends_actions=False).eval()
+    z, state, x_t, t = torch.randn(2, 12, 24), torch.randn(2, 8), torch.randn(2, 10, 7), torch.rand(2)
+    mask = torch.ones(2, 12, dtype=torch.bool)
+    mask[1, 9:] = False
+    ctx = head.encode_context(z, mask, state)
+    assert len(ctx.layer_kv) == 3  # context keys/values computed once, then reused by every Euler step
+    assert torch.allclose(head.velocity(ctx, x_t, t), masked_reference(head, z, mask, state, x_t, t), atol=1e-5)
+    full = ActionHead(action_dim=7, state_dim=8, context_dim=24, chunk_size=10, hidden_size=32, depth=3, num_heads=4)
+    full.load_state_dict(head.state_dict())  # same weights, paper layout: context does see actions -> differs
+    assert not torch.allclose(full.eval().velocity(full.encode_context(z, mask, state), x_t, t),
+                              head.velocity(ctx, x_t, t), atol=1e-4)
+
+
+@pytest.mark.parametrize("conditioning", ["concat", "cross_attention", "adaln"])
+def test_gradient_checkpointing_gives_the_same_loss_and_gradients(tiny_smolvlm, conditioning):
+    torch.manual_seed(0)
+    plain = SimVLAPolicy(make_config(tiny_smolvlm, conditioning=conditioning, head_dropout=0.0)).train()
+    ckpt = SimVLAPolicy(make_config(tiny_smolvlm, conditioning=conditioning, head_dropout=0.0,
+                                    gradient_checkpointing=True)).train()
+    ckpt.load_state_dict(plain.state_dict())
+    batch = make_batch()
+    la, _ = plain.forward(batch)
+    lb, _ = ckpt.forward(batch)
+    la.backward()
+    lb.backward()
+    assert torch.allclose(la, lb, atol=1e-6)
+    for (name, p), q in zip(plain.named_parameters(), ckpt.parameters(), strict=True):
+        assert torch.allclose(p.grad, q.grad, atol=1e-5), name

@@ -5,7 +5,7 @@ or evaluated that way produces numbers that mean nothing (ref §5: the authors' 
 normalised feature without usable stats is an error.
 """
 
-import math
+import logging
 from typing import Any
 
 import torch
@@ -24,6 +24,7 @@ from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME, POLICY_PR
 
 from .configuration_simvla import SimVLAConfig
 
+logger = logging.getLogger(__name__)
 REQUIRED_STATS = {
     NormalizationMode.MEAN_STD: ("mean", "std"),
     NormalizationMode.MIN_MAX: ("min", "max"),
@@ -52,10 +53,16 @@ def check_stats(config: SimVLAConfig, stats: dict[str, dict[str, Any]] | None) -
         if not (torch.isfinite(lo).all() and torch.isfinite(hi).all()):
             raise ValueError(f"stats for {key!r} contain NaN or inf: recompute the dataset stats")
         spread = hi if mode is NormalizationMode.MEAN_STD else hi - lo
-        if (spread <= 0).any():
-            bad = [i for i, s in enumerate(spread.tolist()) if not s > 0 or math.isnan(s)]
-            raise ValueError(f"stats for {key!r} have zero/negative {'std' if mode is NormalizationMode.MEAN_STD else 'range'}"
-                             f" in dims {bad}: a constant dimension cannot be normalised; drop it or use IDENTITY")
+        if (spread < 0).any():
+            raise ValueError(f"stats for {key!r} have a negative {'std' if names[1] == 'std' else 'range'} in dims "
+                             f"{(spread < 0).nonzero().flatten().tolist()}: the stats are corrupt, recompute them")
+        constant = (spread == 0).nonzero().flatten().tolist()
+        if constant and ft.type is FeatureType.STATE:
+            raise ValueError(f"stats for {key!r} have zero spread in dims {constant}: any eval value off the training "
+                             "constant would be divided by ~eps. Remove those dims from the state, or use IDENTITY")
+        if constant:  # an action dim that never moved (e.g. a scripted expert's rotation): predicted as the constant
+            logger.warning("action dims %s of %r are constant in the dataset; the policy will output that constant",
+                           constant, key)
 
 
 def make_simvla_pre_post_processors(

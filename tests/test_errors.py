@@ -85,14 +85,23 @@ STATS = {"observation.state": {"mean": torch.zeros(8), "std": torch.ones(8)},
     (None, "stats.*missing"),
     ({"action": STATS["action"]}, "observation.state.*missing"),
     ({**STATS, "action": {"mean": torch.zeros(7)}}, "action.*missing"),
-    ({**STATS, "action": {"mean": torch.zeros(7), "std": torch.zeros(7)}}, "zero/negative std"),
-    ({**STATS, "action": {"mean": torch.zeros(7), "std": -torch.ones(7)}}, "zero/negative std"),
+    ({**STATS, "observation.state": {"mean": torch.zeros(8), "std": torch.zeros(8)}}, "zero spread in dims"),
+    ({**STATS, "action": {"mean": torch.zeros(7), "std": -torch.ones(7)}}, "negative std"),
     ({**STATS, "action": {"mean": torch.full((7,), float("nan")), "std": torch.ones(7)}}, "NaN or inf"),
     ({**STATS, "action": {"mean": torch.zeros(6), "std": torch.ones(6)}}, "shape"),
 ])
 def test_bad_normalization_stats(tiny_smolvlm, stats, message):
     with pytest.raises(ValueError, match=message):
         make_simvla_pre_post_processors(make_config(tiny_smolvlm), stats)
+
+
+def test_constant_action_dims_are_allowed_with_a_warning(tiny_smolvlm, caplog):
+    """A scripted expert that never rotates has std 0 there; the unnormalised output is exactly the constant."""
+    stats = {**STATS, "action": {"mean": torch.ones(7), "std": torch.tensor([1.0, 1, 1, 0, 0, 0, 1])}}
+    with caplog.at_level(logging.WARNING):
+        _, post = make_simvla_pre_post_processors(make_config(tiny_smolvlm), stats)
+    assert any("[3, 4, 5]" in r.message for r in caplog.records)
+    assert torch.equal(post(torch.full((1, 7), 0.3))[0, 3:6], torch.ones(3))
 
 
 def test_quantile_normalization_needs_quantiles(tiny_smolvlm):

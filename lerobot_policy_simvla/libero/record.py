@@ -33,8 +33,8 @@ class EpisodeResult:
     seconds: float
 
 
-def dataset_features(height: int, width: int) -> dict:
-    image = {"dtype": "video", "shape": (height, width, 3), "names": ["height", "width", "channels"]}
+def dataset_features(height: int, width: int, video: bool = True) -> dict:
+    image = {"dtype": "video" if video else "image", "shape": (height, width, 3), "names": ["height", "width", "channels"]}
     return {
         IMAGE_KEYS[0]: image,
         IMAGE_KEYS[1]: dict(image),
@@ -59,10 +59,12 @@ def record_demos(
     width: int = 256,
     repo_id: str = DEFAULT_REPO_ID,
     max_failures: int = 2,
+    video: bool = True,
 ) -> list[EpisodeResult]:
     """Write `episodes` successful expert demos to a new dataset at `root`; returns every attempt.
 
-    Attempt k starts from LIBERO init state k. Raises RuntimeError after more than `max_failures`
+    Attempt k starts from LIBERO init state k. `video=False` stores PNG frames: bigger on disk, but far
+    cheaper to read at random during training than AV1 video on a CPU. Raises RuntimeError after more than `max_failures`
     failed attempts (the dataset then holds the successes recorded so far).
     """
     root = Path(root)
@@ -84,7 +86,7 @@ def record_demos(
     gym_env = env.envs[0].unwrapped
     task = gym_env.task_description
     dataset = LeRobotDataset.create(
-        repo_id=repo_id, fps=cfg.fps, features=dataset_features(height, width), root=root, robot_type="panda"
+        repo_id=repo_id, fps=cfg.fps, features=dataset_features(height, width, video), root=root, robot_type="panda"
     )
     max_steps = gym_env._max_episode_steps
 
@@ -147,11 +149,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--width", type=int, default=256, help="camera width in pixels")
     parser.add_argument("--repo-id", default=DEFAULT_REPO_ID, help="dataset repo_id stored in its metadata")
     parser.add_argument("--max-failures", type=int, default=2, help="give up after more failed attempts")
+    parser.add_argument("--images", action="store_true", help="store PNG frames instead of AV1 video")
     args = parser.parse_args(argv)
     start = time.monotonic()
     results = record_demos(
         args.root, args.episodes, height=args.height, width=args.width,
-        repo_id=args.repo_id, max_failures=args.max_failures,
+        repo_id=args.repo_id, max_failures=args.max_failures, video=not args.images,
     )
     print(f"[record] {sum(r.success for r in results)} episodes in {args.root} ({time.monotonic() - start:.0f}s total)")
 

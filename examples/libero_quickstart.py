@@ -1,0 +1,110 @@
+"""Offline quick-start: scripted LIBERO demos → a small SimVLA trained with lerobot-train → lerobot-eval in LIBERO.
+
+    python examples/libero_quickstart.py                 # the default run (about 25 min on a 2-core CPU)
+    python examples/libero_quickstart.py --episodes 2 --steps 20 --eval-episodes 1 --episode-length 30  # smoke test
+
+Everything lands in --out: dataset/, tiny_vlm/, train/ (checkpoints), eval/ (videos, eval_info.json) and
+summary.json. Without internet the VLM is a random-init SmolVLM of the real architecture at tiny width
+(pass --vlm HuggingFaceTB/SmolVLM-500M-Instruct --load-vlm-weights on a machine that can download it).
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+BIN = Path(sys.executable).parent
+IMAGE = 128  # camera resolution for recording and eval: rendering dominates the wall time on a CPU
+
+
+def stage(name: str):
+    print(f"\n=== {name} ===", flush=True)
+    return time.monotonic()
+
+
+def run(cmd: list[str], log: Path) -> None:
+    """Run a lerobot CLI, streaming its progress lines, keeping the full log."""
+    print("$", " ".join(cmd), flush=True)
+    with open(log, "w") as f:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        for line in proc.stdout:
+            f.write(line)
+            if "step:" in line or "pc_success" in line:
+                print("  " + line.rstrip()[-160:], flush=True)
+    if proc.wait():
+        tail = "".join(log.read_text().splitlines(keepends=True)[-30:])
+        sys.exit(f"{tail}\n{cmd[0]} failed (exit {proc.returncode}); full log: {log}")
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", type=Path, default=Path("outputs/libero_quickstart"))
+    p.add_argument("--episodes", type=int, default=10, help="scripted demos to record")
+    p.add_argument("--steps", type=int, default=3000, help="lerobot-train steps")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--eval-episodes", type=int, default=5)
+    p.add_argument("--episode-length", type=int, default=200, help="eval step budget (LeRobot's spatial default: 280)")
+    p.add_argument("--vlm", default=None, help="VLM hub id or dir (default: a tiny random SmolVLM built offline)")
+    p.add_argument("--load-vlm-weights", action="store_true", help="load --vlm's pretrained weights")
+    args = p.parse_args(argv)
+
+    from lerobot_policy_simvla.libero.offline import prepare_offline_libero
+    from lerobot_policy_simvla.libero.record import DEFAULT_REPO_ID, record_demos
+    from lerobot_policy_simvla.offline_vlm import build_tiny_smolvlm
+
+    out = args.out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    os.environ.setdefault("HF_HUB_OFFLINE", "1" if args.vlm is None else "0")
+    os.environ.setdefault("WANDB_MODE", "disabled")
+    prepare_offline_libero()  # env vars and asset links are inherited by the CLI subprocesses below
+    times = {}
+
+    t = stage(f"1/3 record {args.episodes} scripted demos (libero_spatial task 0)")
+    dataset = out / "dataset"
+    if not (dataset / "meta" / "info.json").exists():
+        record_demos(dataset, args.episodes, height=IMAGE, width=IMAGE, video=False, max_failures=args.episodes)
+    else:
+        print(f"reusing {dataset}")
+    times["record_s"] = round(time.monotonic() - t)
+
+    t = stage("2/3 train SimVLA with lerobot-train")
+    vlm = args.vlm or str(build_tiny_smolvlm(out / "tiny_vlm"))
+    train = out / "train"
+    if not (train / "checkpoints" / "last").exists():
+        run([str(BIN / "lerobot-train"), "--policy.type=simvla", f"--dataset.repo_id={DEFAULT_REPO_ID}",
+             f"--dataset.root={dataset}", "--dataset.video_backend=pyav", f"--policy.vlm_model_name={vlm}",
+             f"--policy.load_vlm_weights={str(args.load_vlm_weights).lower()}",
+             # a small head and small images so that it trains on a CPU; the recipe knobs are the paper's
+             *([] if args.load_vlm_weights else ["--policy.image_size=64"]),
+             "--policy.head_hidden_size=256", "--policy.head_depth=4", "--policy.head_num_heads=4",
+             "--policy.optimizer_lr=1e-3", "--policy.device=cpu", "--policy.push_to_hub=false",
+             f"--steps={args.steps}", f"--batch_size={args.batch_size}", f"--save_freq={args.steps}",
+             "--log_freq=100", "--num_workers=0", "--wandb.enable=false", f"--output_dir={train}"],
+            out / "train.log")
+    times["train_s"] = round(time.monotonic() - t)
+
+    t = stage(f"3/3 evaluate with lerobot-eval in LIBERO ({args.eval_episodes} episodes)")
+    evaluation = out / "eval"
+    run([str(BIN / "lerobot-eval"), f"--policy.path={train}/checkpoints/last/pretrained_model",
+         "--env.type=libero", "--env.task=libero_spatial", "--env.task_ids=[0]",
+         f"--env.observation_height={IMAGE}", f"--env.observation_width={IMAGE}",
+         f"--env.episode_length={args.episode_length}", f"--eval.n_episodes={args.eval_episodes}",
+         "--eval.batch_size=1", "--eval.use_async_envs=false", f"--output_dir={evaluation}"], out / "eval.log")
+    times["eval_s"] = round(time.monotonic() - t)
+
+    overall = json.loads((evaluation / "eval_info.json").read_text())["overall"]
+    summary = {"success_rate_pct": overall["pc_success"], "eval_episodes": overall["n_episodes"], **times,
+               "dataset": str(dataset), "checkpoint": str(train / "checkpoints" / "last" / "pretrained_model"),
+               "eval_info": str(evaluation / "eval_info.json")}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    print(f"\nSimVLA on libero_spatial task 0: {overall['pc_success']:.0f}% success over {overall['n_episodes']} "
+          f"episodes | record {times['record_s']}s, train {times['train_s']}s, eval {times['eval_s']}s\n"
+          f"artifacts in {out}")
+    return summary
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,90 @@
+"""Test helper (not a test): one rank of a multi-process `lerobot-train`, dumping what that rank trained.
+
+    torchrun --standalone --nproc_per_node=2 tests/ddp_train_probe.py --probe_out=DIR [--probe_no_grad_sync] \
+        <lerobot-train flags>
+
+Runs LeRobot's own `lerobot_train.main()` in this process, unchanged, with two read-only hooks:
+  * `make_policy` (every rank calls it once) is wrapped to keep the policy object and to record the
+    dataset `index` of every sample the policy's forward sees;
+  * after training returns, this rank's full state dict goes to DIR/rank<R>.safetensors and the
+    indices/step count to DIR/rank<R>.json.
+`--probe_no_grad_sync` is the negative control: after `Accelerator.prepare`, DDP's gradient all-reduce
+is switched off (`require_backward_grad_sync = False`, what `DDP.no_sync()` does), so each rank steps
+on its own gradients and the ranks' parameters must drift apart.
+"""
+
+import json
+import os
+import sys
+from pathlib import Path
+
+
+def main() -> None:
+    out, no_sync, rest = None, False, []
+    for arg in sys.argv[1:]:
+        if arg.startswith("--probe_out="):
+            out = Path(arg.split("=", 1)[1])
+        elif arg == "--probe_no_grad_sync":
+            no_sync = True
+        else:
+            rest.append(arg)
+    if out is None:
+        raise SystemExit("--probe_out=DIR is required")
+    sys.argv = [sys.argv[0], *rest]  # what lerobot-train's parser sees
+
+    import torch
+    from lerobot.scripts import lerobot_train
+    from safetensors.torch import save_file
+
+    captured: dict = {"indices": []}
+    make_policy = lerobot_train.make_policy
+
+    def capturing_make_policy(*args, **kwargs):
+        policy = make_policy(*args, **kwargs)
+        forward = policy.forward
+
+        def recording_forward(batch, *f_args, **f_kwargs):
+            if "index" in batch:
+                captured["indices"].append([int(i) for i in batch["index"].flatten()])
+            return forward(batch, *f_args, **f_kwargs)
+
+        policy.forward = recording_forward  # DDP calls module(...) -> this instance attribute
+        captured["policy"] = policy
+        if torch.distributed.is_initialized():
+            captured["backend"] = torch.distributed.get_backend()
+        return policy
+
+    lerobot_train.make_policy = capturing_make_policy
+
+    if no_sync:
+        from accelerate import Accelerator
+
+        prepare = Accelerator.prepare
+
+        def prepare_without_grad_sync(self, *objects, **kwargs):
+            prepared = prepare(self, *objects, **kwargs)
+            for obj in prepared if isinstance(prepared, tuple) else (prepared,):
+                if isinstance(obj, torch.nn.parallel.DistributedDataParallel):
+                    obj.require_backward_grad_sync = False
+                    captured["ddp_sync_disabled"] = True
+            return prepared
+
+        Accelerator.prepare = prepare_without_grad_sync
+
+    lerobot_train.main()
+
+    rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
+    policy = captured["policy"]
+    out.mkdir(parents=True, exist_ok=True)
+    save_file({k: v.detach().cpu().clone().contiguous() for k, v in policy.state_dict().items()},
+              str(out / f"rank{rank}.safetensors"))
+    (out / f"rank{rank}.json").write_text(json.dumps({
+        "rank": rank, "world_size": world, "indices": captured["indices"],
+        "train_steps": int(policy.train_steps) if hasattr(policy, "train_steps") else None,
+        "ddp_sync_disabled": captured.get("ddp_sync_disabled", False),
+        "backend": captured.get("backend"),
+    }))
+
+
+if __name__ == "__main__":
+    main()

@@ -290,8 +290,8 @@ def _sync(device):
         torch.cuda.synchronize()
 
 
-def gemm_gflops(device: str, n: int = 2048, reps: int = 5) -> dict[str, dict[str, float]]:
-    out = {}
+def gemm_gflops(device: str, n: int = 2048) -> dict[str, dict[str, float]]:
+    out, reps = {}, 50 if device.startswith("cuda") else 5
     for name, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
         a, b = torch.randn(n, n, dtype=dtype, device=device), torch.randn(n, n, dtype=dtype, device=device)
         a @ b
@@ -401,6 +401,8 @@ def train_worker(spec: dict) -> dict:
         threading.Thread(target=watch, daemon=True).start()
     torch.manual_seed(0)
     policy, pre = build_policy(spec["label"], device, {k: Path(v) for k, v in spec["assets"].items()})
+    if spec["precision"] == "bf16" and spec["label"] == "X-VLA":  # X-VLA's own bf16: the whole model in bf16
+        res["bf16_mode"] = set_bf16(spec["label"], policy)
     res["rss_after_build_gb"] = _rss_gb() if device == "cpu" else None
     cfg = policy.config
     batch = pre(raw_observation(TRAIN_BATCH, chunk=cfg.chunk_size))
@@ -427,7 +429,7 @@ def train_worker(spec: dict) -> dict:
             raise RuntimeError(f"non-finite loss {loss}")
         return time.perf_counter() - t
 
-    res["warmup_s"] = step()
+    res["warmup_s"] = step() if spec["warmup"] else None
     res["steps_s"] = [step() for _ in range(spec["steps"])]
     res["step_median_s"] = statistics.median(res["steps_s"])
     if device == "cpu":
@@ -441,11 +443,11 @@ def train_worker(spec: dict) -> dict:
     return res
 
 
-def run_training(jobs, device, assets, steps, mem_cap_gb, workdir: Path, log) -> dict:
+def run_training(jobs, device, assets, steps, warmup, mem_cap_gb, workdir: Path, log) -> dict:
     results = {}
     for label, precision in jobs:
         out = workdir / f"train_{len(results)}.json"
-        spec = dict(label=label, precision=precision, device=device, steps=steps, mem_cap_gb=mem_cap_gb,
+        spec = dict(label=label, precision=precision, device=device, steps=steps, warmup=warmup, mem_cap_gb=mem_cap_gb,
                     out=str(out), assets={k: str(v) for k, v in assets.items()})
         t = time.perf_counter()
         proc = subprocess.run([sys.executable, "-m", "lerobot_policy_simvla.bench", "--_train-worker", json.dumps(spec)],

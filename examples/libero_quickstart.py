@@ -2,6 +2,7 @@
 
     python examples/libero_quickstart.py                 # the default run (about 25 min on a 2-core CPU)
     python examples/libero_quickstart.py --episodes 2 --steps 20 --eval-episodes 1 --episode-length 30  # smoke test
+    python examples/libero_quickstart.py --out outputs/qs_prefix --policy.context_attends_actions=false  # any --policy.* flag
 
 Everything lands in --out: dataset/, tiny_vlm/, train/ (checkpoints), eval/ (videos, eval_info.json) and
 summary.json. Without internet the VLM is a random-init SmolVLM of the real architecture at tiny width
@@ -49,7 +50,9 @@ def main(argv=None) -> dict:
     p.add_argument("--episode-length", type=int, default=200, help="eval step budget (LeRobot's spatial default: 280)")
     p.add_argument("--vlm", default=None, help="VLM hub id or dir (default: a tiny random SmolVLM built offline)")
     p.add_argument("--load-vlm-weights", action="store_true", help="load --vlm's pretrained weights")
-    args = p.parse_args(argv)
+    args, train_overrides = p.parse_known_args(argv)
+    if any(not a.startswith("--policy.") for a in train_overrides):
+        p.error(f"unknown arguments {train_overrides}: only --policy.* overrides are passed on to lerobot-train")
 
     from lerobot_policy_simvla.libero.offline import prepare_offline_libero
     from lerobot_policy_simvla.libero.record import DEFAULT_REPO_ID, record_demos
@@ -65,7 +68,9 @@ def main(argv=None) -> dict:
     t = stage(f"1/3 record {args.episodes} scripted demos (libero_spatial task 0)")
     dataset = out / "dataset"
     if not (dataset / "meta" / "info.json").exists():
-        record_demos(dataset, args.episodes, height=IMAGE, width=IMAGE, video=False, max_failures=args.episodes)
+        # demos start after the init states lerobot-eval uses (episode i -> init state i): eval starts are unseen
+        record_demos(dataset, args.episodes, height=IMAGE, width=IMAGE, video=False, max_failures=args.episodes,
+                     first_init_state=args.eval_episodes)
     else:
         print(f"reusing {dataset}")
     times["record_s"] = round(time.monotonic() - t)
@@ -82,7 +87,8 @@ def main(argv=None) -> dict:
              "--policy.head_hidden_size=256", "--policy.head_depth=4", "--policy.head_num_heads=4",
              "--policy.optimizer_lr=1e-3", "--policy.device=cpu", "--policy.push_to_hub=false",
              f"--steps={args.steps}", f"--batch_size={args.batch_size}", f"--save_freq={args.steps}",
-             "--log_freq=100", "--num_workers=0", "--wandb.enable=false", f"--output_dir={train}"],
+             "--log_freq=100", "--num_workers=0", "--wandb.enable=false", f"--output_dir={train}",
+             *train_overrides],
             out / "train.log")
     times["train_s"] = round(time.monotonic() - t)
 

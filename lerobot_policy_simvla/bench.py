@@ -529,7 +529,7 @@ def main(argv=None):
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     parser.add_argument("--repeats", type=int, default=None, help="timed chunks per row (default 5, --quick 1)")
     parser.add_argument("--quick", action="store_true",
-                        help="smoke test: 1 repeat, 1 timed training step, training of SimVLA-S and SmolVLA only")
+                        help="smoke test: 1 repeat; training only SimVLA-S and SmolVLA (fp32), 1 step, no warm-up")
     parser.add_argument("--train-steps", type=int, default=None, help="timed training steps after 1 warm-up (2)")
     parser.add_argument("--skip-train", action="store_true")
     parser.add_argument("--mem-cap-gb", type=float, default=19.0,
@@ -543,14 +543,17 @@ def main(argv=None):
     if args.device == "cuda" and not torch.cuda.is_available():
         parser.error("--device cuda: no CUDA device visible")
     repeats = args.repeats or (1 if args.quick else 5)
-    steps = args.train_steps or (1 if args.quick else 2)
+    steps, warmup = args.train_steps or (1 if args.quick else 2), not args.quick
     labels = [*SIMVLA_VARIANTS, *BASELINES]
+    not_trained = {lb: "trains like its concat row (same layers and tokens, only the attention mask differs)"
+                   for lb in labels if "prefix-cache" in lb}
     if args.skip_train:
-        jobs = []
+        jobs, not_trained = [], dict.fromkeys(labels, "--skip-train")
     elif args.quick:
         jobs = [("SimVLA-S", "fp32"), ("SmolVLA", "fp32")]
+        not_trained = {lb: "--quick" for lb in labels if lb not in ("SimVLA-S", "SmolVLA")}
     else:
-        jobs = [(lb, "fp32") for lb in labels] + [("SimVLA-S", "bf16"), ("SimVLA-L", "bf16"), ("SmolVLA", "bf16")]
+        jobs = [(lb, p) for p in ("fp32", "bf16") for lb in labels if lb not in not_trained]
     t0 = time.perf_counter()
 
     def log(msg):
@@ -563,13 +566,12 @@ def main(argv=None):
     log(f"GEMM 2048³: {gemm_start}")
     with tempfile.TemporaryDirectory(prefix="simvla_bench_") as tmp:
         assets = build_assets(Path(tmp))
-        train = run_training(jobs, args.device, assets, steps, args.mem_cap_gb, Path(tmp), log)
+        train = run_training(jobs, args.device, assets, steps, warmup, args.mem_cap_gb, Path(tmp), log)
         rows = run_inference(labels, args.device, assets, repeats, log)
     gemm_end = gemm_gflops(args.device)
     gemm = {p: {"best": max(gemm_start[p]["best"], gemm_end[p]["best"]),
                 "median": statistics.median([gemm_start[p]["median"], gemm_end[p]["median"]])} for p in gemm_start}
     info["load_avg_end"] = os.getloadavg()
-    skipped = [lb for lb in labels if not any(j[0] == lb for j in jobs)]
     print(f"\nSimVLA vs SmolVLA vs X-VLA — random weights, real sizes, 2 views × {IMAGE_SIZE} px, batch 1 "
           f"inference, device {args.device}")
     print(f"machine: {info['cpu']}, {info['cores']} cores, torch {info['torch']} ({info['threads']} threads)"
@@ -577,16 +579,21 @@ def main(argv=None):
           + f"; load avg start {info['load_avg_start'][0]:.1f}, end {info['load_avg_end'][0]:.1f}")
     print(f"GEMM 2048³ ceiling (best of start/end): fp32 {gemm['fp32']['best']:.0f} GFLOP/s, "
           f"bf16 {gemm['bf16']['best']:.0f} GFLOP/s (medians {gemm['fp32']['median']:.0f} / {gemm['bf16']['median']:.0f})")
-    print(f"chunk: median of {repeats} after 1 warm-up, rows interleaved; training: median of {steps} step(s) "
-          "after 1 warm-up, fp32 unless bf16 (autocast), one subprocess per row\n")
+    print(f"chunk: median of {repeats} after 1 warm-up, rows interleaved; training (batch {TRAIN_BATCH}): median of "
+          f"{steps} step(s){' after 1 warm-up' if warmup else ', first step, no warm-up'}, one subprocess per row\n")
     print(table(rows, train, gemm, labels))
-    print("\n* GFLOP/chunk: SimVLA rows from the analytic model (lerobot_policy_simvla.bench.simvla_flops), others from "
-          "the FLOP counter; 'counted' = torch FLOP counter with math SDPA (matmuls only).")
-    print("n_action_steps / chunk: " + ", ".join(f"{lb} {rows[lb]['n_action_steps']}/{rows[lb]['chunk_size']}"
-                                                 for lb in ("SimVLA-S", "SmolVLA", "X-VLA")))
-    print("bf16 modes: " + "; ".join(f"{lb}: {rows[lb]['bf16_mode']}" for lb in ("SimVLA-S", "SmolVLA", "X-VLA")))
-    if skipped:
-        print("training not run (—) for: " + ", ".join(skipped) + (" (--quick)" if args.quick else ""))
+    print("\nGFLOP/chunk: SimVLA rows from the analytic model (simvla_flops in this file), * = the FLOP counter; "
+          "'counted' = torch's FLOP counter with the math SDPA kernel (matmuls only).")
+    print("per action = chunk / n_action_steps (" + ", ".join(
+        f"{lb} {rows[lb]['n_action_steps']} of {rows[lb]['chunk_size']}" for lb in ("SimVLA-S", "SmolVLA", "X-VLA"))
+        + "); ×SmolVLA compares rows of the same precision.")
+    print("bf16: " + "; ".join(f"{lb}: {rows[lb]['bf16_mode']}" for lb in ("SimVLA-S", "SmolVLA", "X-VLA"))
+          + ". Training bf16 = torch.autocast (as lerobot-train with --policy.dtype=bfloat16); X-VLA also casts its weights.")
+    print(f"peak mem: {'peak RSS of the training subprocess (model build included)' if args.device == 'cpu' else 'torch.cuda.max_memory_allocated'}"
+          "; OOM = the subprocess crossed the memory cap shown (90 % of free memory at its start, at most --mem-cap-gb) "
+          "and stopped itself.")
+    if not_trained:
+        print("training not run (—): " + "; ".join(f"{lb}: {why}" for lb, why in not_trained.items()))
     if args.json:
         def key(k):
             return " ".join(k) if isinstance(k, tuple) else k

@@ -253,3 +253,37 @@ def test_libero_pro_lan_eval_sends_the_perturbed_instruction(sandbox, replay_che
     calls = [json.loads(line) for line in task_log.read_text().splitlines()]
     assert len(calls) == 5
     assert {tuple(c["task"]) for c in calls} == {(perturbed,)} and perturbed != TASK0
+
+
+EVAL_INFO_FIELDS = {"avg_sum_reward", "avg_max_reward", "pc_success", "n_episodes", "eval_s", "video_paths"}
+
+
+def test_converted_authors_checkpoint_runs_in_lerobot_eval(sandbox, tiny_smolvlm, tmp_path):
+    """simvla-convert output (synthetic release layout) straight into `lerobot-eval --env.type=libero`."""
+    from test_convert import upstream_checkpoint
+
+    from lerobot_policy_simvla.convert import convert
+
+    src, _ = upstream_checkpoint(tmp_path / "upstream", tiny_smolvlm)
+    out = convert(str(src), str(src / "libero_norm.json"), str(tmp_path / "converted"), vlm=str(tiny_smolvlm))
+    _run([LEROBOT_EVAL, f"--policy.path={out}", "--env.type=libero", "--env.task=libero_spatial",
+          "--env.task_ids=[0]", "--env.episode_length=10", "--eval.n_episodes=1", "--eval.batch_size=1",
+          "--eval.use_async_envs=false", f"--output_dir={tmp_path / 'eval'}"])
+    overall = json.loads((tmp_path / "eval" / "eval_info.json").read_text())["overall"]
+    assert EVAL_INFO_FIELDS <= set(overall) and overall["n_episodes"] == 1
+
+
+def test_quickstart_stages_at_ci_size(sandbox, tmp_path):
+    """The README's main job, shrunk: record 1 demo, train 10 steps, evaluate 1 short episode."""
+    out = tmp_path / "qs"
+    proc = _run([sys.executable, str(Path(__file__).parents[1] / "examples" / "libero_quickstart.py"),
+                 "--out", str(out), "--episodes", "1", "--steps", "10", "--batch-size", "4",
+                 "--eval-episodes", "1", "--episode-length", "15"], timeout=900)
+    summary = json.loads((out / "summary.json").read_text())
+    assert {"record_s", "train_s", "eval_s", "success_rate_pct"} <= set(summary)
+    assert (out / "dataset" / "meta" / "info.json").is_file()
+    assert (Path(summary["checkpoint"]) / "model.safetensors").is_file()
+    overall = json.loads(Path(summary["eval_info"]).read_text())["overall"]
+    assert EVAL_INFO_FIELDS <= set(overall) and overall["n_episodes"] == 1
+    assert list((out / "eval" / "videos").rglob("*.mp4"))
+    assert "% success over 1 episodes" in proc.stdout

@@ -181,3 +181,17 @@ def test_processors_normalize_and_unnormalize(policy):
     assert torch.allclose(out["action"], (batch["action"] - 1.0) / 0.5, atol=1e-6)
     assert out["task"] == batch["task"]
     assert torch.allclose(post(torch.zeros(2, 7)), torch.ones(2, 7))
+
+
+def test_invalid_views_are_masked_out(policy):
+    """Valid views form a prefix; an invalid view's pixels cannot reach the other tokens."""
+    batch = make_batch()
+    images = policy._prepare_images(batch, 2)
+    ids, mask = policy._tokenize(batch["task"], 2, "cpu")
+    view_mask = torch.tensor([[True, True], [True, False]])
+    z, z_mask = policy.vlm.encode(images, view_mask, ids, mask)
+    other = images.clone()
+    other[1, 1] = torch.randn_like(other[1, 1])
+    z2, _ = policy.vlm.encode(other, view_mask, ids, mask)
+    assert torch.allclose(z[z_mask], z2[z_mask], atol=1e-5)
+    assert not z_mask[1, 16:32].any() and z_mask[0, 16:32].all()  # 16 tokens per 64 px view of the tiny VLM

@@ -60,11 +60,14 @@ def record_demos(
     repo_id: str = DEFAULT_REPO_ID,
     max_failures: int = 2,
     video: bool = True,
+    first_init_state: int = 0,
 ) -> list[EpisodeResult]:
     """Write `episodes` successful expert demos to a new dataset at `root`; returns every attempt.
 
-    Attempt k starts from LIBERO init state k. `video=False` stores PNG frames: bigger on disk, but far
-    cheaper to read at random during training than AV1 video on a CPU. Raises RuntimeError after more than `max_failures`
+    Attempt k starts from LIBERO init state first_init_state + k (lerobot-eval's episode i uses init
+    state i, so first_init_state >= the number of eval episodes keeps the eval starts unseen).
+    `video=False` stores PNG frames: bigger on disk, but far cheaper to read at random during training
+    than AV1 video on a CPU. Raises RuntimeError after more than `max_failures`
     failed attempts (the dataset then holds the successes recorded so far).
     """
     root = Path(root)
@@ -89,6 +92,7 @@ def record_demos(
         repo_id=repo_id, fps=cfg.fps, features=dataset_features(height, width, video), root=root, robot_type="panda"
     )
     max_steps = gym_env._max_episode_steps
+    gym_env.init_state_id = first_init_state
 
     def frame_from(obs) -> dict:
         batch = preprocess_observation(obs)
@@ -150,11 +154,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repo-id", default=DEFAULT_REPO_ID, help="dataset repo_id stored in its metadata")
     parser.add_argument("--max-failures", type=int, default=2, help="give up after more failed attempts")
     parser.add_argument("--images", action="store_true", help="store PNG frames instead of AV1 video")
+    parser.add_argument("--first-init-state", type=int, default=0, help="LIBERO init state of the first attempt")
     args = parser.parse_args(argv)
     start = time.monotonic()
     results = record_demos(
         args.root, args.episodes, height=args.height, width=args.width,
         repo_id=args.repo_id, max_failures=args.max_failures, video=not args.images,
+        first_init_state=args.first_init_state,
     )
     print(f"[record] {sum(r.success for r in results)} episodes in {args.root} ({time.monotonic() - start:.0f}s total)")
 

@@ -33,7 +33,7 @@ def run(cmd: list[str], log: Path) -> None:
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         for line in proc.stdout:
             f.write(line)
-            if "step:" in line or "pc_success" in line:
+            if "step:" in line or "pc_success" in line or line.startswith("[record]"):
                 print("  " + line.rstrip()[-160:], flush=True)
     if proc.wait():
         tail = "".join(log.read_text().splitlines(keepends=True)[-30:])
@@ -55,7 +55,7 @@ def main(argv=None) -> dict:
         p.error(f"unknown arguments {train_overrides}: only --policy.* overrides are passed on to lerobot-train")
 
     from lerobot_policy_simvla.libero.offline import prepare_offline_libero
-    from lerobot_policy_simvla.libero.record import DEFAULT_REPO_ID, record_demos
+    from lerobot_policy_simvla.libero.record import DEFAULT_REPO_ID
     from lerobot_policy_simvla.offline_vlm import build_tiny_smolvlm
 
     out = args.out.resolve()
@@ -68,9 +68,11 @@ def main(argv=None) -> dict:
     t = stage(f"1/3 record {args.episodes} scripted demos (libero_spatial task 0)")
     dataset = out / "dataset"
     if not (dataset / "meta" / "info.json").exists():
-        # demos start after the init states lerobot-eval uses (episode i -> init state i): eval starts are unseen
-        record_demos(dataset, args.episodes, height=IMAGE, width=IMAGE, video=False, max_failures=args.episodes,
-                     first_init_state=args.eval_episodes)
+        # in its own process, so the simulator's threads end with it; demos start after the init states
+        # lerobot-eval uses (episode i -> init state i), so the eval starts are unseen
+        run([sys.executable, "-m", "lerobot_policy_simvla.libero.record", f"--root={dataset}",
+             f"--episodes={args.episodes}", f"--height={IMAGE}", f"--width={IMAGE}", "--images",
+             f"--max-failures={args.episodes}", f"--first-init-state={args.eval_episodes}"], out / "record.log")
     else:
         print(f"reusing {dataset}")
     times["record_s"] = round(time.monotonic() - t)
@@ -82,7 +84,7 @@ def main(argv=None) -> dict:
         run([str(BIN / "lerobot-train"), "--policy.type=simvla", f"--dataset.repo_id={DEFAULT_REPO_ID}",
              f"--dataset.root={dataset}", "--dataset.video_backend=pyav", f"--policy.vlm_model_name={vlm}",
              f"--policy.load_vlm_weights={str(args.load_vlm_weights).lower()}",
-             # a small head and small images so that it trains on a CPU; the recipe knobs are the paper's
+             # a small head, small images and a higher LR so that it trains on a CPU in minutes
              *([] if args.load_vlm_weights else ["--policy.image_size=64"]),
              "--policy.head_hidden_size=256", "--policy.head_depth=4", "--policy.head_num_heads=4",
              "--policy.optimizer_lr=1e-3", "--policy.device=cpu", "--policy.push_to_hub=false",

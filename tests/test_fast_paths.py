@@ -19,26 +19,26 @@ def test_observation_only_work_happens_once_per_chunk(tiny_smolvlm):
     assert counts == {"context_proj": 1, "action_encoder": 10}
 
 
-def test_bf16_autocast_matches_fp32_within_bf16_tolerance(tiny_smolvlm):
+def plain_and_fast_actions(vlm, **flags):
+    """Actions of the plain policy and of one with `flags`, same weights, same inputs and noise."""
     torch.manual_seed(0)
-    plain = SimVLAPolicy(make_config(tiny_smolvlm)).eval()
-    fast = SimVLAPolicy(make_config(tiny_smolvlm, inference_autocast_bf16=True)).eval()
+    plain = SimVLAPolicy(make_config(vlm)).eval()
+    fast = SimVLAPolicy(make_config(vlm, **flags)).eval()
     fast.load_state_dict(plain.state_dict())
     batch, noise = make_batch(), torch.randn(2, 10, 7)
-    a, b = plain.predict_action_chunk(batch, noise=noise), fast.predict_action_chunk(batch, noise=noise)
+    return plain.predict_action_chunk(batch, noise=noise), fast.predict_action_chunk(batch, noise=noise)
+
+
+def test_bf16_autocast_matches_fp32_within_bf16_tolerance(tiny_smolvlm):
+    a, b = plain_and_fast_actions(tiny_smolvlm, inference_autocast_bf16=True)
     assert b.dtype == torch.float32
     assert not torch.equal(a, b)  # it really ran in bf16
     assert torch.allclose(a, b, atol=0.1, rtol=0.05), (a - b).abs().max()
 
 
 def test_compiled_head_matches_plain(tiny_smolvlm):
-    torch.manual_seed(0)
-    plain = SimVLAPolicy(make_config(tiny_smolvlm)).eval()
-    compiled = SimVLAPolicy(make_config(tiny_smolvlm, compile_head=True)).eval()
-    compiled.load_state_dict(plain.state_dict())
-    batch, noise = make_batch(), torch.randn(2, 10, 7)
-    assert torch.allclose(plain.predict_action_chunk(batch, noise=noise),
-                          compiled.predict_action_chunk(batch, noise=noise), atol=1e-5)
+    a, b = plain_and_fast_actions(tiny_smolvlm, compile_head=True)
+    assert torch.allclose(a, b, atol=1e-5)
 
 
 def masked_reference(head: ActionHead, z, z_mask, state, x_t, t):

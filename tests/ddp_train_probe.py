@@ -6,8 +6,8 @@
 Runs LeRobot's own `lerobot_train.main()` in this process, unchanged, with two read-only hooks:
   * `make_policy` (every rank calls it once) is wrapped to keep the policy object and to record the
     dataset `index` of every sample the policy's forward sees;
-  * after training returns, this rank's full state dict goes to DIR/rank<R>.safetensors and the
-    indices/step count to DIR/rank<R>.json.
+  * `Accelerator.end_training` (every rank calls it as the last line of training) is wrapped to write
+    this rank's full state dict to DIR/rank<R>.safetensors and the indices/step count to DIR/rank<R>.json.
 `--probe_no_grad_sync` is the negative control: after `Accelerator.prepare`, DDP's gradient all-reduce
 is switched off (`require_backward_grad_sync = False`, what `DDP.no_sync()` does), so each rank steps
 on its own gradients and the ranks' parameters must drift apart.
@@ -33,8 +33,8 @@ def main() -> None:
     sys.argv = [sys.argv[0], *rest]  # what lerobot-train's parser sees
 
     import torch
+    from accelerate import Accelerator
     from lerobot.scripts import lerobot_train
-    from safetensors.torch import save_file
 
     captured: dict = {"indices": []}
     make_policy = lerobot_train.make_policy
@@ -57,8 +57,6 @@ def main() -> None:
     lerobot_train.make_policy = capturing_make_policy
 
     if no_sync:
-        from accelerate import Accelerator
-
         prepare = Accelerator.prepare
 
         def prepare_without_grad_sync(self, *objects, **kwargs):
@@ -71,9 +69,31 @@ def main() -> None:
 
         Accelerator.prepare = prepare_without_grad_sync
 
-    lerobot_train.main()
+    end_training = Accelerator.end_training
 
-    rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
+    def dump_then_end_training(self):
+        """Every rank calls this as train()'s last line, after the last optimizer step."""
+        captured["distributed_type"] = str(self.distributed_type)
+        dump(out, captured)
+        end_training(self)
+        # Seen here (torch 2.11, gloo, ~1 run in 10): when train() returns, freeing the DDP reducer hangs for
+        # ever in ~ProcessGroupGloo (a worker-thread join). Nothing of lerobot-train runs after end_training,
+        # so leave now, without that teardown.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
+
+    Accelerator.end_training = dump_then_end_training
+    lerobot_train.main()
+    raise SystemExit("lerobot-train returned without calling Accelerator.end_training")
+
+
+def dump(out: Path, captured: dict) -> None:
+    import torch
+    from safetensors.torch import save_file
+
+    rank = torch.distributed.get_rank() if torch.distributed.is_initialized() else 0
+    world = torch.distributed.get_world_size() if torch.distributed.is_initialized() else 1
     policy = captured["policy"]
     out.mkdir(parents=True, exist_ok=True)
     save_file({k: v.detach().cpu().clone().contiguous() for k, v in policy.state_dict().items()},
@@ -83,6 +103,7 @@ def main() -> None:
         "train_steps": int(policy.train_steps) if hasattr(policy, "train_steps") else None,
         "ddp_sync_disabled": captured.get("ddp_sync_disabled", False),
         "backend": captured.get("backend"),
+        "distributed_type": captured.get("distributed_type"),
     }))
 
 

@@ -9,6 +9,7 @@ from both ranks happening to do the same thing.
 
 import json
 import os
+import signal
 import subprocess
 from pathlib import Path
 
@@ -19,6 +20,7 @@ from safetensors.torch import load_file
 
 PROBE = Path(__file__).with_name("ddp_train_probe.py")
 STEPS, BATCH = 3, 2
+TIMEOUT_S = 240
 
 
 def launch(launcher: str, dataset: Path, vlm: Path, out: Path, *probe_flags: str) -> str:
@@ -32,8 +34,15 @@ def launch(launcher: str, dataset: Path, vlm: Path, out: Path, *probe_flags: str
             *tiny_policy_flags(vlm), f"--steps={STEPS}", f"--batch_size={BATCH}", "--num_workers=0",
             "--wandb.enable=false", f"--output_dir={out / 'run'}", "--log_freq=1", "--save_checkpoint=false"]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
-    log = proc.stdout + proc.stderr
+    # Own process group: on a timeout the launcher *and* its worker ranks are killed, no orphans left.
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+                            start_new_session=True)
+    try:
+        log, _ = proc.communicate(timeout=TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        log, _ = proc.communicate()
+        raise AssertionError(f"{launcher} did not finish in {TIMEOUT_S} s:\n{log[-6000:]}") from None
     assert proc.returncode == 0, f"{launcher} failed ({proc.returncode}):\n{log[-6000:]}"
     return log
 

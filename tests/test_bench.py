@@ -1,0 +1,38 @@
+"""The benchmark's analytic FLOP model agrees with torch's FLOP counter (math SDPA) on a tiny SimVLA."""
+
+import pytest
+import torch
+from conftest import make_batch, make_config
+
+from lerobot_policy_simvla import SimVLAPolicy
+from lerobot_policy_simvla.bench import counted_flops, simvla_flops
+
+
+@pytest.mark.parametrize("context_attends_actions", [True, False])
+def test_flop_model_matches_the_flop_counter(tiny_smolvlm, context_attends_actions):
+    policy = SimVLAPolicy(make_config(tiny_smolvlm, context_attends_actions=context_attends_actions)).eval()
+    batch = make_batch()
+    del batch["action"], batch["action_is_pad"]
+    batch = {k: v[:1] for k, v in batch.items()}  # the model is per chunk of batch 1
+    counted, actions = counted_flops(lambda: policy.predict_action_chunk(batch))
+    model = simvla_flops(policy.config, policy.vlm_config, n_views=2)
+    assert actions.shape == (1, 10, 7)
+    assert model["total"] == pytest.approx(counted, rel=1e-3)
+    steps = policy.config.num_inference_steps
+    assert model["head_all_steps"] == steps * model["head_per_step"]
+
+
+def test_prefix_cache_is_cheaper_per_step(tiny_smolvlm):
+    cfg = make_config(tiny_smolvlm)
+    vlm_config = SimVLAPolicy(cfg).vlm_config
+    full = simvla_flops(cfg, vlm_config, 2)
+    cached = simvla_flops(make_config(tiny_smolvlm, context_attends_actions=False), vlm_config, 2)
+    assert cached["head_per_step"] < full["head_per_step"] and cached["vision"] == full["vision"]
+    with pytest.raises(NotImplementedError):
+        simvla_flops(make_config(tiny_smolvlm, conditioning="adaln"), vlm_config, 2)
+
+
+def test_counted_flops_sees_attention():
+    q = torch.randn(1, 2, 16, 8)
+    flops, _ = counted_flops(lambda: torch.nn.functional.scaled_dot_product_attention(q, q, q))
+    assert flops == 4 * 16 * 16 * 8 * 2  # QKᵀ + A·V over 2 heads of width 8

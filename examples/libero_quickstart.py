@@ -1,6 +1,6 @@
 """Offline quick-start: scripted LIBERO demos → a small SimVLA trained with lerobot-train → lerobot-eval in LIBERO.
 
-    python examples/libero_quickstart.py                 # the default run (about 25 min on a 2-core CPU)
+    python examples/libero_quickstart.py                 # the default run (about 21 min on a 2-core CPU)
     python examples/libero_quickstart.py --episodes 2 --steps 20 --eval-episodes 1 --episode-length 30  # smoke test
     python examples/libero_quickstart.py --out outputs/qs_prefix --policy.context_attends_actions=false  # any --policy.* flag
 
@@ -44,8 +44,8 @@ def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=Path("outputs/libero_quickstart"))
     p.add_argument("--episodes", type=int, default=10, help="scripted demos to record")
-    p.add_argument("--steps", type=int, default=3000, help="lerobot-train steps")
-    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--steps", type=int, default=2000, help="lerobot-train steps")
+    p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--eval-episodes", type=int, default=5)
     p.add_argument("--episode-length", type=int, default=200, help="eval step budget (LeRobot's spatial default: 280)")
     p.add_argument("--vlm", default=None, help="VLM hub id or dir (default: a tiny random SmolVLM built offline)")

@@ -11,6 +11,8 @@ from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig, CosineDecayWithWarmupSchedulerConfig
 
+from .action_head import CONDITIONING_MODES
+
 HEAD_PRESETS = {"small": (768, 12, 12), "large": (1024, 24, 16)}  # (hidden, depth, heads), §4.1
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -96,8 +98,8 @@ class SimVLAConfig(PreTrainedConfig):
         super().__post_init__()
         if self.head_size not in HEAD_PRESETS:
             raise ValueError(f"head_size must be one of {list(HEAD_PRESETS)}, got {self.head_size!r}")
-        if self.conditioning not in ("concat", "cross_attention", "adaln"):
-            raise ValueError(f"conditioning must be 'concat', 'cross_attention' or 'adaln', got {self.conditioning!r}")
+        if self.conditioning not in CONDITIONING_MODES:
+            raise ValueError(f"conditioning must be one of {CONDITIONING_MODES}, got {self.conditioning!r}")
         if not self.context_attends_actions and self.conditioning != "concat":
             raise ValueError("context_attends_actions=false only applies to conditioning='concat'")
         if self.hidden_size % self.num_heads:

@@ -34,7 +34,8 @@ REQUIRED_STATS = {
 
 
 def check_stats(config: SimVLAConfig, stats: dict[str, dict[str, Any]] | None) -> None:
-    """Every feature with a non-identity normalization needs finite stats with a positive spread."""
+    """Every feature with a non-identity normalization needs finite stats of the right shape; a negative
+    spread is corrupt, and a constant state dimension would blow up at eval (a constant action is fine)."""
     features = {**config.input_features, **config.output_features}
     for key, ft in features.items():
         mode = config.normalization_mapping.get(ft.type.value, NormalizationMode.IDENTITY)

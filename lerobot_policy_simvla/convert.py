@@ -11,12 +11,11 @@ import json
 from pathlib import Path
 
 import torch
-from huggingface_hub import snapshot_download
 from lerobot.configs import FeatureType, PolicyFeature
 from safetensors.torch import load_file
 
 from .configuration_simvla import SimVLAConfig
-from .modeling_simvla import SimVLAPolicy, check_keys
+from .modeling_simvla import SimVLAPolicy, check_keys, resolve_checkpoint_dir
 from .processor_simvla import make_simvla_pre_post_processors
 
 DEFAULT_VLM = "HuggingFaceTB/SmolVLM-500M-Instruct"
@@ -29,11 +28,6 @@ LIBERO_FEATURES = {  # what LeRobot's LIBERO env + LiberoProcessorStep deliver
               "observation.state": PolicyFeature(FeatureType.STATE, (8,))},
     "output": {"action": PolicyFeature(FeatureType.ACTION, (7,))},
 }
-
-
-def _resolve(path_or_id: str) -> Path:
-    path = Path(path_or_id)
-    return path if path.is_dir() else Path(snapshot_download(path_or_id, allow_patterns=["*.json", "*.safetensors"]))
 
 
 def upstream_config_to_ours(up: dict, vlm: str, device: str = "cpu") -> SimVLAConfig:
@@ -83,7 +77,7 @@ def upstream_stats(norm_json: Path) -> dict[str, dict[str, torch.Tensor]]:
 
 
 def convert(checkpoint: str, norm_stats: str, out_dir: str, vlm: str = DEFAULT_VLM) -> Path:
-    src = _resolve(checkpoint)
+    src = resolve_checkpoint_dir(checkpoint)
     config = upstream_config_to_ours(json.loads((src / "config.json").read_text()), vlm)
     stats = upstream_stats(Path(norm_stats))
     policy = SimVLAPolicy(config)  # VLM architecture + tokenizer from `vlm`; weights come from the checkpoint

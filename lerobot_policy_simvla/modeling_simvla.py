@@ -156,9 +156,9 @@ class SimVLAPolicy(PreTrainedPolicy):
 
     # --- observation → context -----------------------------------------------------------------------
     def _encode(self, batch: dict[str, Tensor]):
-        state = batch[self.config.state_key] if self.config.state_key in batch else None
-        if state is None:
+        if self.config.state_key not in batch:
             raise KeyError(f"batch has no {self.config.state_key!r}; keys: {sorted(batch)}")
+        state = batch[self.config.state_key]
         if state.dim() != 2 or state.shape[1] != self.config.state_dim:
             raise ValueError(f"{self.config.state_key} has shape {tuple(state.shape)}, expected (B, "
                              f"{self.config.state_dim}) as in the checkpoint's input features")
@@ -167,10 +167,8 @@ class SimVLAPolicy(PreTrainedPolicy):
         input_ids, text_mask = self._tokenize(batch.get("task"), state.shape[0], state.device)
         image_mask = torch.ones(images.shape[:2], dtype=torch.bool, device=images.device)
         mask = text_mask if self.config.mask_padding else None
-        if self.config.freeze_vlm or self.train_steps < self.config.vlm_freeze_steps:
-            with torch.no_grad():
-                z, z_mask = self.vlm.encode(images, image_mask, input_ids, mask)
-        else:
+        vlm_frozen = self.config.freeze_vlm or self.train_steps < self.config.vlm_freeze_steps
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not vlm_frozen):
             z, z_mask = self.vlm.encode(images, image_mask, input_ids, mask)
         return self.head.encode_context(z, z_mask, state)
 
@@ -282,11 +280,8 @@ Fine-tune: `lerobot-train --policy.path={repo} --dataset.repo_id=<dataset> --pol
                         local_files_only: bool = False, token=None, **kwargs) -> "SimVLAPolicy":
         """Load a checkpoint dir or hub repo. Unlike LeRobot's default (strict=False, warnings), missing,
         unexpected or mis-shaped weights raise; pass strict=False to load partially on purpose."""
-        path = Path(pretrained_name_or_path)
-        if not path.is_dir():
-            path = Path(snapshot_download(str(pretrained_name_or_path), revision=revision, cache_dir=cache_dir,
-                                          force_download=force_download, local_files_only=local_files_only,
-                                          token=token, allow_patterns=["*.json", "*.safetensors", "*.md"]))
+        path = resolve_checkpoint_dir(pretrained_name_or_path, revision=revision, cache_dir=cache_dir,
+                                      force_download=force_download, local_files_only=local_files_only, token=token)
         if config is None:
             config = load_config(path)
         if not (path / VLM_SUBDIR).is_dir():
@@ -297,6 +292,14 @@ Fine-tune: `lerobot-train --policy.path={repo} --dataset.repo_id=<dataset> --pol
         policy.to(config.device)
         policy.eval()
         return policy
+
+
+def resolve_checkpoint_dir(name_or_path, **hub_kwargs) -> Path:
+    """A local directory as is; a hub id through huggingface_hub's cache (honours HF_HUB_OFFLINE)."""
+    path = Path(name_or_path)
+    if path.is_dir():
+        return path
+    return Path(snapshot_download(str(name_or_path), allow_patterns=["*.json", "*.safetensors", "*.md"], **hub_kwargs))
 
 
 def load_config(path: Path) -> SimVLAConfig:

@@ -62,8 +62,13 @@ SIMVLA_VARIANTS = {
     "SimVLA-S prefix-cache": dict(head_size="small", context_attends_actions=False),
     "SimVLA-L": dict(head_size="large"),
     "SimVLA-L prefix-cache": dict(head_size="large", context_attends_actions=False),
+    "SimVLA-S cuda-graph": dict(head_size="small", cuda_graph=True),  # --device cuda only
+    "SimVLA-L cuda-graph": dict(head_size="large", cuda_graph=True),
 }
 BASELINES = ("SmolVLA", "X-VLA")
+# Training-memory options (`--memory-options`), each a set of SimVLA config overrides; same math.
+MEMORY_OPTIONS = {"checkpointing": dict(gradient_checkpointing=True), "fused AdamW": dict(optimizer_fused=True)}
+PAPER_DEFAULT = "SimVLA-L"  # the config's defaults: large head (T6)
 
 
 # ====================================================================================================
@@ -233,8 +238,9 @@ def shared_vlm():
         modeling_simvla.load_backbone = original
 
 
-def build_policy(label: str, device: str, assets: dict[str, Path]):
-    """(policy, preprocessor) for a row label, random weights, in eval mode on `device`."""
+def build_policy(label: str, device: str, assets: dict[str, Path], options=()):
+    """(policy, preprocessor) for a row label, random weights, in eval mode on `device`; `options` are
+    MEMORY_OPTIONS names (SimVLA only)."""
     from lerobot.policies.factory import make_pre_post_processors
 
     inputs, outputs = _features()
@@ -243,8 +249,9 @@ def build_policy(label: str, device: str, assets: dict[str, Path]):
         from .configuration_simvla import SimVLAConfig
         from .modeling_simvla import SimVLAPolicy
 
+        overrides = {k: v for name in options for k, v in MEMORY_OPTIONS[name].items()}
         cfg = SimVLAConfig(vlm_model_name=str(assets["simvla_vlm"]), load_vlm_weights=False, **common,
-                           **SIMVLA_VARIANTS[label])
+                           **SIMVLA_VARIANTS[label], **overrides)
         policy = SimVLAPolicy(cfg)
     elif label == "SmolVLA":
         from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
@@ -345,7 +352,7 @@ def run_inference(labels, device, assets, repeats, log) -> dict:
             row = rows[label]
             if precision == "bf16":
                 row["bf16_mode"] = set_bf16(label, policies[label][0])
-            if precision == "fp32":
+            if precision == "fp32" and "cuda-graph" not in label:  # a graph replay dispatches no ops to count
                 flops, out = counted_flops(lambda label=label: chunk(label))
                 row["flop_counted"] = flops
             else:
@@ -361,7 +368,7 @@ def run_inference(labels, device, assets, repeats, log) -> dict:
         for label in labels:
             rows[label][precision] = {"median_s": statistics.median(times[label]), "min_s": min(times[label]),
                                       "max_s": max(times[label]), "all_s": times[label]}
-    del policies
+    policies.clear()
     gc.collect()
     return rows
 
@@ -385,7 +392,7 @@ def _available_gb():
 def train_worker(spec: dict) -> dict:
     """Runs in its own process: build, one warm-up step, `steps` timed steps; peak memory of this process."""
     device, out_path = spec["device"], Path(spec["out"])
-    res = {"label": spec["label"], "precision": spec["precision"], "phase": "build"}
+    res = {"label": spec["label"], "precision": spec["precision"], "options": spec["options"], "phase": "build"}
     if device == "cpu":  # abort ourselves rather than let the kernel's OOM killer pick a neighbour's process
         cap = min(spec["mem_cap_gb"], 0.9 * (_available_gb() + _rss_gb()))
         res["mem_cap_gb"] = cap
@@ -400,7 +407,8 @@ def train_worker(spec: dict) -> dict:
 
         threading.Thread(target=watch, daemon=True).start()
     torch.manual_seed(0)
-    policy, pre = build_policy(spec["label"], device, {k: Path(v) for k, v in spec["assets"].items()})
+    policy, pre = build_policy(spec["label"], device, {k: Path(v) for k, v in spec["assets"].items()},
+                               spec["options"])
     if spec["precision"] == "bf16" and spec["label"] == "X-VLA":  # X-VLA's own bf16: the whole model in bf16
         res["bf16_mode"] = set_bf16(spec["label"], policy)
     res["rss_after_build_gb"] = _rss_gb() if device == "cpu" else None
@@ -422,16 +430,19 @@ def train_worker(spec: dict) -> dict:
         res["phase"] = "backward"
         loss.backward()
         res["phase"] = "optimizer"
+        _sync(device)
+        t_opt = time.perf_counter()
         torch.nn.utils.clip_grad_norm_(params, preset.grad_clip_norm)
         optimizer.step()
         _sync(device)
         if not torch.isfinite(loss):
             raise RuntimeError(f"non-finite loss {loss}")
-        return time.perf_counter() - t
+        return time.perf_counter() - t, time.perf_counter() - t_opt
 
-    res["warmup_s"] = step() if spec["warmup"] else None
-    res["steps_s"] = [step() for _ in range(spec["steps"])]
+    res["warmup_s"] = step()[0] if spec["warmup"] else None
+    res["steps_s"], res["optimizer_s"] = map(list, zip(*(step() for _ in range(spec["steps"])), strict=True))
     res["step_median_s"] = statistics.median(res["steps_s"])
+    res["optimizer_median_s"] = statistics.median(res["optimizer_s"])
     if device == "cpu":
         res["peak_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
         res["peak_kind"] = "peak RSS of the process (build included)"
@@ -444,10 +455,12 @@ def train_worker(spec: dict) -> dict:
 
 
 def run_training(jobs, device, assets, steps, warmup, mem_cap_gb, workdir: Path, log) -> dict:
+    """jobs: (label, precision, options) tuples, also the keys of the result."""
     results = {}
-    for label, precision in jobs:
+    for label, precision, options in jobs:
         out = workdir / f"train_{len(results)}.json"
-        spec = dict(label=label, precision=precision, device=device, steps=steps, warmup=warmup, mem_cap_gb=mem_cap_gb,
+        spec = dict(label=label, precision=precision, options=list(options), device=device, steps=steps, warmup=warmup,
+                    mem_cap_gb=mem_cap_gb,
                     out=str(out), assets={k: str(v) for k, v in assets.items()})
         t = time.perf_counter()
         proc = subprocess.run([sys.executable, "-m", "lerobot_policy_simvla.bench", "--_train-worker", json.dumps(spec)],
@@ -459,8 +472,8 @@ def run_training(jobs, device, assets, steps, warmup, mem_cap_gb, workdir: Path,
             oom = proc.returncode in (-9, 137) or "out of memory" in tail.lower()
             res = {"status": "OOM" if oom else "failed", "detail": f"exit {proc.returncode}: {tail}"}
         res["wall_s"] = time.perf_counter() - t
-        results[(label, precision)] = res
-        log(f"train {label} {precision}: {res['status']}"
+        results[(label, precision, options)] = res
+        log(f"train {label} {precision} {' + '.join(options)}: {res['status']}"
             + (f", step {res['step_median_s']:.1f} s, peak {res['peak_gb']:.1f} GB" if res["status"] == "ok"
                else f" ({res.get('detail', '')[:300]})"))
     return results
@@ -480,15 +493,15 @@ def table(rows, train, gemm, labels) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for precision in ("fp32", "bf16"):
         ref = rows.get("SmolVLA", {}).get(precision)
-        ref_train = train.get(("SmolVLA", precision), {})
+        ref_train = train.get(("SmolVLA", precision, ()), {})
         for label in labels:
             row, m = rows[label], rows[label][precision]
-            counted = row["flop_counted"] / 1e9
+            counted = row["flop_counted"] / 1e9 if "flop_counted" in row else None
             gflop = row["flop_model"]["total"] / 1e9 if "flop_model" in row else counted
             per_action = m["median_s"] / row["n_action_steps"]
             ref_action = ref["median_s"] / rows["SmolVLA"]["n_action_steps"] if ref else None
             achieved = gflop / m["median_s"]
-            tr = train.get((label, precision))
+            tr = train.get((label, precision, ()))
             if tr is None:
                 tr_s = tr_mem = "—"
                 tr_ratio = mem_ratio = "—"
@@ -503,11 +516,37 @@ def table(rows, train, gemm, labels) -> str:
                 mem_ratio = _ratio(tr["peak_gb"], ref_train.get("peak_gb")) if ok_ref else "—"
             lines.append("| " + " | ".join([
                 label, precision, f"{row['params_total'] / 1e6:.0f} ({row['params_trainable'] / 1e6:.0f})",
-                f"{gflop:.0f}" + ("" if "flop_model" in row else "*"), f"{counted:.0f}",
+                f"{gflop:.0f}" + ("" if "flop_model" in row else "*"), "—" if counted is None else f"{counted:.0f}",
                 f"{m['median_s']:.2f} ({m['min_s']:.2f}–{m['max_s']:.2f})", f"{per_action * 1e3:.0f}",
                 _ratio(m["median_s"], ref and ref["median_s"]), _ratio(per_action, ref_action),
                 f"{achieved:.0f}", f"{100 * achieved / gemm[precision]['best']:.0f} %", tr_s, tr_ratio, tr_mem,
                 mem_ratio]) + " |")
+    return "\n".join(lines)
+
+
+def _train_cells(tr) -> tuple[str, str]:
+    if tr["status"] == "ok":
+        return f"{tr['step_median_s']:.1f}", f"{tr['peak_gb']:.1f}"
+    return tr["status"], (f"> {tr['mem_cap_gb']:.1f}" if tr["status"] == "OOM" and "mem_cap_gb" in tr else "—")
+
+
+def memory_table(train) -> str:
+    """One row per (precision, options) of the paper-default model. Ratios are against the first row of the same
+    precision that fit in memory (marked "ref"), so an option's effect shows even when "none" runs out."""
+    head = ("| model | prec. | options | train step s (b=8) | of it: clip + AdamW s | peak mem GB | step ×ref "
+            "| mem ×ref |")
+    lines, refs = [head, "|" + "---|" * 8], {}
+    for (label, precision, options), tr in train.items():
+        if tr["status"] == "ok":
+            refs.setdefault(precision, tr)
+        ref = refs.get(precision)
+        step, mem = _train_cells(tr)
+        ratios = ((_ratio(tr["step_median_s"], ref["step_median_s"]), _ratio(tr["peak_gb"], ref["peak_gb"]))
+                  if tr["status"] == "ok" else ("—", "—"))
+        name = " + ".join(options) or "none"
+        opt = f"{tr['optimizer_median_s']:.2f}" if tr["status"] == "ok" else "—"
+        lines.append(f"| {label} | {precision} | {name}{' (ref)' if tr is ref else ''} | {step} | {opt} | {mem} | "
+                     f"{ratios[0]} | {ratios[1]} |")
     return "\n".join(lines)
 
 
@@ -532,6 +571,9 @@ def main(argv=None):
                         help="smoke test: 1 repeat; training only SimVLA-S and SmolVLA (fp32), 1 step, no warm-up")
     parser.add_argument("--train-steps", type=int, default=None, help="timed training steps after 1 warm-up (2)")
     parser.add_argument("--skip-train", action="store_true")
+    parser.add_argument("--memory-options", action="store_true",
+                        help=f"only training: {PAPER_DEFAULT} at batch {TRAIN_BATCH} in fp32 and bf16 with every "
+                             f"combination of {list(MEMORY_OPTIONS)}")
     parser.add_argument("--mem-cap-gb", type=float, default=19.0,
                         help="CPU: a training subprocess above this RSS (or 90 %% of free memory) stops as OOM")
     parser.add_argument("--json", type=Path, default=None, help="also write every measurement here")
@@ -544,16 +586,21 @@ def main(argv=None):
         parser.error("--device cuda: no CUDA device visible")
     repeats = args.repeats or (1 if args.quick else 5)
     steps, warmup = args.train_steps or (1 if args.quick else 2), not args.quick
-    labels = [*SIMVLA_VARIANTS, *BASELINES]
+    labels = [lb for lb in [*SIMVLA_VARIANTS, *BASELINES] if "cuda-graph" not in lb or args.device == "cuda"]
     not_trained = {lb: "trains like its concat row (same layers and tokens, only the attention mask differs)"
                    for lb in labels if "prefix-cache" in lb}
+    not_trained.update({lb: "an inference path" for lb in labels if "cuda-graph" in lb})
     if args.skip_train:
         jobs, not_trained = [], dict.fromkeys(labels, "--skip-train")
     elif args.quick:
-        jobs = [("SimVLA-S", "fp32"), ("SmolVLA", "fp32")]
+        jobs = [("SimVLA-S", "fp32", ()), ("SmolVLA", "fp32", ())]
         not_trained = {lb: "--quick" for lb in labels if lb not in ("SimVLA-S", "SmolVLA")}
     else:
-        jobs = [(lb, p) for p in ("fp32", "bf16") for lb in labels if lb not in not_trained]
+        jobs = [(lb, p, ()) for p in ("fp32", "bf16") for lb in labels if lb not in not_trained]
+    if args.memory_options:
+        names = list(MEMORY_OPTIONS)
+        combos = [()] + [(n,) for n in names] + [tuple(names)]
+        jobs = [(PAPER_DEFAULT, p, c) for p in ("fp32", "bf16") for c in combos]
     t0 = time.perf_counter()
 
     def log(msg):
@@ -567,7 +614,18 @@ def main(argv=None):
     with tempfile.TemporaryDirectory(prefix="simvla_bench_") as tmp:
         assets = build_assets(Path(tmp))
         train = run_training(jobs, args.device, assets, steps, warmup, args.mem_cap_gb, Path(tmp), log)
-        rows = run_inference(labels, args.device, assets, repeats, log)
+        rows = {} if args.memory_options else run_inference(labels, args.device, assets, repeats, log)
+    train_json = {" ".join([k[0], k[1], *k[2]]): v for k, v in train.items()}
+    if args.memory_options:
+        peak = ("peak RSS of the process (build included)" if args.device == "cpu"
+                else "torch.cuda.max_memory_allocated")
+        print(f"\nTraining memory options, {PAPER_DEFAULT} (paper defaults), batch {TRAIN_BATCH}, device "
+              f"{args.device}, {info['cpu']}, torch {info['torch']}; median of {steps} step(s)"
+              f"{' after 1 warm-up' if warmup else ''}, one subprocess per row; peak mem = {peak}")
+        print(memory_table(train))
+        if args.json:
+            args.json.write_text(json.dumps({"machine": info, "train": train_json}, indent=1, default=str))
+        return
     gemm_end = gemm_gflops(args.device)
     gemm = {p: {"best": max(gemm_start[p]["best"], gemm_end[p]["best"]),
                 "median": statistics.median([gemm_start[p]["median"], gemm_end[p]["median"]])} for p in gemm_start}
@@ -595,12 +653,8 @@ def main(argv=None):
     if not_trained:
         print("training not run (—): " + "; ".join(f"{lb}: {why}" for lb, why in not_trained.items()))
     if args.json:
-        def key(k):
-            return " ".join(k) if isinstance(k, tuple) else k
-
         args.json.write_text(json.dumps({"machine": info, "gemm_start": gemm_start, "gemm_end": gemm_end,
-                                         "repeats": repeats, "rows": rows, "train": {key(k): v for k, v in train.items()}},
-                                        indent=1, default=str))
+                                         "repeats": repeats, "rows": rows, "train": train_json}, indent=1, default=str))
 
 
 if __name__ == "__main__":

@@ -5,10 +5,11 @@ Citations: §x = paper section, T6 = Table 6 (ablations, defaults row), T7 = Tab
 Fields marked FIX deliberately differ from the authors' code; the value reproducing upstream is given.
 """
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
+import torch
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
-from lerobot.optim import AdamWConfig
+from lerobot.optim import AdamWConfig, OptimizerConfig
 from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig, CosineDecayWithWarmupSchedulerConfig
 
 from .action_head import CONDITIONING_MODES
@@ -16,6 +17,18 @@ from .action_head import CONDITIONING_MODES
 HEAD_PRESETS = {"small": (768, 12, 12), "large": (1024, 24, 16)}  # (hidden, depth, heads), §4.1
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@OptimizerConfig.register_subclass("simvla_adamw_fused")
+@dataclass
+class FusedAdamWConfig(AdamWConfig):
+    """AdamW with torch's fused kernel (CUDA and CPU): the same update rule as one fused op over all of a
+    group's tensors, instead of a Python loop of elementwise ops (with their temporaries) per parameter."""
+
+    def build(self, params):
+        kwargs = asdict(self)
+        kwargs.pop("grad_clip_norm")
+        return torch.optim.AdamW(params, fused=True, **kwargs)
 
 
 @PreTrainedConfig.register_subclass("simvla")
@@ -92,7 +105,9 @@ class SimVLAConfig(PreTrainedConfig):
     # --- speed / memory (same math) ------------------------------------------------------------------
     inference_autocast_bf16: bool = False  # bf16 autocast in predict_action_chunk (within bf16 tolerance)
     compile_head: bool = False  # torch.compile the head's velocity function
+    cuda_graph: bool = False  # CUDA only: replay the whole Euler loop from one captured CUDA graph
     gradient_checkpointing: bool = False  # recompute VLM and head activations in backward: less memory
+    optimizer_fused: bool = False  # fused AdamW kernel (FusedAdamWConfig): same update, ~3x faster optimizer step
 
     def __post_init__(self):
         super().__post_init__()
@@ -117,6 +132,9 @@ class SimVLAConfig(PreTrainedConfig):
             raise ValueError(f"scheduler must be 'none' or 'cosine', got {self.scheduler!r}")
         if self.resize_interpolation not in ("bilinear", "bicubic"):
             raise ValueError(f"resize_interpolation must be 'bilinear' or 'bicubic', got {self.resize_interpolation!r}")
+        if self.cuda_graph and self.compile_head:
+            raise ValueError("cuda_graph and compile_head are alternatives: pick one (torch.compile with "
+                             "mode='reduce-overhead' would capture CUDA graphs itself)")
         if self.dtype not in ("bfloat16", "float16", "float32"):
             raise ValueError(f"dtype must be bfloat16, float16 or float32, got {self.dtype!r}")
 
@@ -187,8 +205,9 @@ class SimVLAConfig(PreTrainedConfig):
         return None
 
     def get_optimizer_preset(self) -> AdamWConfig:
-        return AdamWConfig(lr=self.optimizer_lr, betas=self.optimizer_betas, eps=self.optimizer_eps,
-                           weight_decay=self.optimizer_weight_decay, grad_clip_norm=self.optimizer_grad_clip_norm)
+        adamw = FusedAdamWConfig if self.optimizer_fused else AdamWConfig
+        return adamw(lr=self.optimizer_lr, betas=self.optimizer_betas, eps=self.optimizer_eps,
+                     weight_decay=self.optimizer_weight_decay, grad_clip_norm=self.optimizer_grad_clip_norm)
 
     def get_scheduler_preset(self):
         if self.scheduler == "cosine":

@@ -22,8 +22,9 @@ from safetensors.torch import load_model
 from torch import Tensor
 
 from . import flow_matching as fm
-from .action_head import ActionHead
+from .action_head import ActionHead, Context
 from .configuration_simvla import SimVLAConfig
+from .cuda_graph import CUDAGraphed
 from .keys import load_layout, split
 from .vlm import load_backbone, load_tokenizer
 
@@ -65,6 +66,7 @@ class SimVLAPolicy(PreTrainedPolicy):
             self.vlm.enable_gradient_checkpointing()
             self.head.gradient_checkpointing = True
         self._velocity = torch.compile(self.head.velocity) if config.compile_head else self.head.velocity
+        self._graphed_denoise = CUDAGraphed(self._denoise, self.head) if config.cuda_graph else None
         self._token_cache: dict[str, tuple[list[int], list[int]]] = {}
         self.reset()
 
@@ -112,15 +114,21 @@ class SimVLAPolicy(PreTrainedPolicy):
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
         """(B, chunk_size, action_dim) normalised actions: the VLM runs once, then Euler steps in the head."""
         device = batch[self.config.state_key].device
+        if self._graphed_denoise is not None and device.type != "cuda":
+            raise ValueError(f"cuda_graph=True needs the policy on a CUDA device, but the inputs are on {device}: "
+                             "set --policy.device=cuda or leave --policy.cuda_graph off")
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.config.inference_autocast_bf16):
             ctx = self._encode(batch)
             b = ctx.state.shape[0]
             if noise is None:
                 noise = torch.randn(b, self.config.chunk_size, self.config.action_dim, device=device,
                                     generator=self._noise_source(device))
-            actions = fm.euler_integrate(lambda x, t: self._velocity(ctx, x, t), noise.float(),
-                                         self.config.num_inference_steps)
+            actions = (self._graphed_denoise or self._denoise)(ctx, noise.float())
         return actions.float()
+
+    def _denoise(self, ctx: Context, noise: Tensor) -> Tensor:
+        """Everything after the VLM: the Euler loop over the head (what cuda_graph captures)."""
+        return fm.euler_integrate(lambda x, t: self._velocity(ctx, x, t), noise, self.config.num_inference_steps)
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:

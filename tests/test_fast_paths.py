@@ -50,7 +50,7 @@ def masked_reference(head: ActionHead, z, z_mask, state, x_t, t):
     tokens = torch.cat([x_t, state[:, None].expand(b, h, -1), temb[:, None].expand(b, h, -1)], -1)
     x = torch.cat([head.action_encoder(tokens), head.context_proj(z)], 1)
     x = x + head.pos_emb[:, : x.shape[1]]
-    n, length = x.shape[1], z.shape[1]
+    n = x.shape[1]
     allowed = torch.ones(b, n, n, dtype=torch.bool)
     allowed[:, h:, :h] = False  # context queries cannot attend action keys
     allowed &= torch.cat([torch.ones(b, h, dtype=torch.bool), z_mask], 1)[:, None, :]
@@ -94,3 +94,60 @@ def test_gradient_checkpointing_gives_the_same_loss_and_gradients(tiny_smolvlm, 
     assert torch.allclose(la, lb, atol=1e-6)
     for (name, p), q in zip(plain.named_parameters(), ckpt.parameters(), strict=True):
         assert torch.allclose(p.grad, q.grad, atol=1e-5), name
+
+
+def test_fused_adamw_follows_the_same_trajectory(tiny_smolvlm):
+    """optimizer_fused swaps in torch's fused AdamW kernel: same update rule, so the same parameters after
+    a few steps (up to float rounding), through the same preset LeRobot's trainer builds."""
+    torch.manual_seed(0)
+    policies = [SimVLAPolicy(make_config(tiny_smolvlm, head_dropout=0.0, optimizer_fused=fused)).train()
+                for fused in (False, True)]
+    policies[1].load_state_dict(policies[0].state_dict())
+    initial = [p.detach().clone() for p in policies[0].parameters()]
+    optimizers = [p.config.get_optimizer_preset().build(p.get_optim_params()) for p in policies]
+    assert [o.defaults["fused"] for o in optimizers] == [None, True]
+    assert [g["lr"] for g in optimizers[1].param_groups] == [2e-4, 2e-5]  # both groups, VLM at 0.1x
+    for step in range(3):
+        for policy, opt in zip(policies, optimizers, strict=True):
+            opt.zero_grad()
+            policy.forward(make_batch(seed=step))[0].backward()
+            opt.step()
+    for (name, a), b, start in zip(policies[0].named_parameters(), policies[1].parameters(), initial, strict=True):
+        assert not torch.equal(a, start), f"{name} did not train"
+        if name.endswith("attn.qkv.bias"):  # the key bias's gradient is 0 up to rounding (softmax is shift-
+            keep = torch.ones_like(a, dtype=torch.bool)  # invariant), and Adam normalises that rounding noise
+            keep[a.numel() // 3: 2 * a.numel() // 3] = False
+            a, b = a[keep], b[keep]
+        assert torch.allclose(a, b, atol=1e-6, rtol=1e-5), name
+
+
+needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a CUDA GPU")
+
+
+@needs_cuda
+@pytest.mark.parametrize("variant", [{}, {"context_attends_actions": False}, {"conditioning": "cross_attention"},
+                                     {"conditioning": "adaln"}, {"inference_autocast_bf16": True}])
+def test_cuda_graph_replays_the_plain_path(tiny_smolvlm, variant):
+    torch.manual_seed(0)
+    plain = SimVLAPolicy(make_config(tiny_smolvlm, device="cuda", **variant)).cuda().eval()
+    graphed = SimVLAPolicy(make_config(tiny_smolvlm, device="cuda", cuda_graph=True, **variant)).cuda().eval()
+    graphed.load_state_dict(plain.state_dict())
+    for batch_size, seed in [(2, 0), (2, 1), (4, 2)]:  # replay with new inputs, then a new shape (re-capture)
+        batch = {k: v.cuda() if torch.is_tensor(v) else v for k, v in make_batch(batch_size, seed=seed).items()}
+        noise = torch.randn(batch_size, 10, 7, device="cuda")
+        a, b = plain.predict_action_chunk(batch, noise=noise), graphed.predict_action_chunk(batch, noise=noise)
+        assert torch.allclose(a, b, atol=1e-5), (variant, batch_size, (a - b).abs().max())
+    with torch.no_grad():  # in-place weight updates (fine-tuning between evals) reach the captured graph
+        for p, q in zip(plain.parameters(), graphed.parameters(), strict=True):
+            p.add_(0.01)
+            q.add_(0.01)
+    assert torch.allclose(plain.predict_action_chunk(batch, noise=noise),
+                          graphed.predict_action_chunk(batch, noise=noise), atol=1e-5)
+
+
+def test_cuda_graph_refuses_cpu_and_compile(tiny_smolvlm):
+    policy = SimVLAPolicy(make_config(tiny_smolvlm, cuda_graph=True)).eval()
+    with pytest.raises(ValueError, match="cuda_graph=True needs the policy on a CUDA device"):
+        policy.predict_action_chunk(make_batch())
+    with pytest.raises(ValueError, match="cuda_graph and compile_head are alternatives"):
+        make_config(tiny_smolvlm, cuda_graph=True, compile_head=True)

@@ -1,5 +1,6 @@
 """The real `lerobot-train` CLI on a LeRobot v3 dataset written to disk, offline."""
 
+import json
 import re
 import signal
 import subprocess
@@ -44,14 +45,17 @@ def test_train_checkpoint_load_and_identical_actions(tiny_dataset, tiny_smolvlm,
 
 
 def test_killed_run_resumes_on_the_same_loss_trajectory(tiny_dataset, tiny_smolvlm, tmp_path):
+    """Also runs the fused AdamW preset: its optimizer type must parse back from train_config.json on resume."""
     steps = 60
-    full = run_cli("lerobot-train", *train_flags(tiny_dataset, tiny_smolvlm, tmp_path / "full", steps, save_freq=5))
+    fused = {"policy.optimizer_fused": "true"}
+    full = run_cli("lerobot-train", *train_flags(tiny_dataset, tiny_smolvlm, tmp_path / "full", steps, save_freq=5,
+                                                 **fused))
     reference = losses(full.stdout + full.stderr)
     assert len(reference) == steps
 
     out = tmp_path / "killed"
     proc = subprocess.Popen([str(BIN / "lerobot-train"), *train_flags(tiny_dataset, tiny_smolvlm, out, steps,
-                                                                         save_freq=5)],
+                                                                         save_freq=5, **fused)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     last = out / "checkpoints" / "last"
     deadline = time.time() + 600
@@ -60,6 +64,8 @@ def test_killed_run_resumes_on_the_same_loss_trajectory(tiny_dataset, tiny_smolv
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     killed_at = int(last.resolve().name)
+    train_config = json.loads((last / "pretrained_model" / "train_config.json").read_text())
+    assert train_config["optimizer"]["type"] == "simvla_adamw_fused"
     assert killed_at < steps, "the run finished before it could be killed"
     resumed = run_cli("lerobot-train", f"--config_path={last}/pretrained_model/train_config.json", "--resume=true")
     after = losses(resumed.stdout + resumed.stderr)

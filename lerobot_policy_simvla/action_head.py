@@ -108,7 +108,9 @@ class Context:
     """Observation-only quantities, computed once per chunk and reused by every Euler step."""
 
     tokens: torch.Tensor | None  # projected Z_t (+ position embedding in concat mode)
-    mask: torch.Tensor | None  # (B, L) True = attend; None = attend to everything
+    # True = attend, over the keys the action queries see: (B, L) context tokens (cross_attention) or
+    # (B, H + L) [actions | context] (concat); None = attend to everything
+    mask: torch.Tensor | None
     state: torch.Tensor  # normalised proprio (B, d_s)
     cond: torch.Tensor | None = None  # adaln: pooled-context + proprio part of the condition
     layer_kv: list | None = None  # prefix cache: per-layer (k, v) of the context stream
@@ -178,7 +180,8 @@ class ActionHead(nn.Module):
             raise ValueError(f"action head sequence of {n} tokens (chunk {self.chunk_size} + {tokens.shape[1]} VLM "
                              f"tokens) exceeds max_len {self.max_len}: use fewer/smaller views or raise head_max_len")
         tokens = tokens + self.pos_emb[:, self.chunk_size:n]
-        ctx = Context(tokens, z_mask, state)
+        key_mask = None if z_mask is None else torch.cat([z_mask.new_ones(z.shape[0], self.chunk_size), z_mask], 1)
+        ctx = Context(tokens, key_mask, state)
         if self.uses_prefix_cache:  # context stream never sees the actions: run it through the blocks once
             ctx.layer_kv, h = [], tokens
             for blk in self.blocks:
@@ -204,13 +207,11 @@ class ActionHead(nn.Module):
             for blk in self.blocks:
                 x = self._run(blk, x, context=ctx.tokens, context_mask=ctx.mask)[0]
         elif self.uses_prefix_cache:
-            mask = None if ctx.mask is None else torch.cat([ctx.mask.new_ones(b, h), ctx.mask], dim=1)
             for blk, kv in zip(self.blocks, ctx.layer_kv, strict=True):
-                x = self._run(blk, x, key_mask=mask, extra_kv=kv)[0]
+                x = self._run(blk, x, key_mask=ctx.mask, extra_kv=kv)[0]
         else:
             x = torch.cat([x, ctx.tokens], dim=1)
-            mask = None if ctx.mask is None else torch.cat([ctx.mask.new_ones(b, h), ctx.mask], dim=1)
             for blk in self.blocks:
-                x = self._run(blk, x, key_mask=mask)[0]
+                x = self._run(blk, x, key_mask=ctx.mask)[0]
             x = x[:, :h]
         return self.action_decoder(self.norm(x))

@@ -486,6 +486,12 @@ def _ratio(a, b):
     return f"{a / b:.2f}×" if a and b else "—"
 
 
+def _train_cells(tr) -> tuple[str, str]:
+    if tr["status"] == "ok":
+        return f"{tr['step_median_s']:.1f}", f"{tr['peak_gb']:.1f}"
+    return tr["status"], (f"> {tr['mem_cap_gb']:.1f}" if tr["status"] == "OOM" and "mem_cap_gb" in tr else "—")
+
+
 def table(rows, train, gemm, labels) -> str:
     head = ["policy", "prec.", "params M (trainable)", "GFLOP/chunk", "counted", "chunk s (min–max)",
             "per action ms", "chunk ×SmolVLA", "per action ×SmolVLA", "GFLOP/s", "% GEMM peak",
@@ -502,18 +508,10 @@ def table(rows, train, gemm, labels) -> str:
             ref_action = ref["median_s"] / rows["SmolVLA"]["n_action_steps"] if ref else None
             achieved = gflop / m["median_s"]
             tr = train.get((label, precision, ()))
-            if tr is None:
-                tr_s = tr_mem = "—"
-                tr_ratio = mem_ratio = "—"
-            elif tr["status"] != "ok":
-                tr_s, tr_mem, tr_ratio, mem_ratio = tr["status"], "—", "—", "—"
-                if tr["status"] == "OOM" and "mem_cap_gb" in tr:
-                    tr_mem = f"> {tr['mem_cap_gb']:.1f}"
-            else:
-                tr_s, tr_mem = f"{tr['step_median_s']:.1f}", f"{tr['peak_gb']:.1f}"
-                ok_ref = ref_train.get("status") == "ok"
-                tr_ratio = _ratio(tr["step_median_s"], ref_train.get("step_median_s")) if ok_ref else "—"
-                mem_ratio = _ratio(tr["peak_gb"], ref_train.get("peak_gb")) if ok_ref else "—"
+            tr_s, tr_mem = _train_cells(tr) if tr else ("—", "—")
+            both_ok = tr is not None and tr["status"] == "ok" and ref_train.get("status") == "ok"
+            tr_ratio = _ratio(tr["step_median_s"], ref_train["step_median_s"]) if both_ok else "—"
+            mem_ratio = _ratio(tr["peak_gb"], ref_train["peak_gb"]) if both_ok else "—"
             lines.append("| " + " | ".join([
                 label, precision, f"{row['params_total'] / 1e6:.0f} ({row['params_trainable'] / 1e6:.0f})",
                 f"{gflop:.0f}" + ("" if "flop_model" in row else "*"), "—" if counted is None else f"{counted:.0f}",
@@ -522,12 +520,6 @@ def table(rows, train, gemm, labels) -> str:
                 f"{achieved:.0f}", f"{100 * achieved / gemm[precision]['best']:.0f} %", tr_s, tr_ratio, tr_mem,
                 mem_ratio]) + " |")
     return "\n".join(lines)
-
-
-def _train_cells(tr) -> tuple[str, str]:
-    if tr["status"] == "ok":
-        return f"{tr['step_median_s']:.1f}", f"{tr['peak_gb']:.1f}"
-    return tr["status"], (f"> {tr['mem_cap_gb']:.1f}" if tr["status"] == "OOM" and "mem_cap_gb" in tr else "—")
 
 
 def memory_table(train) -> str:

@@ -1,11 +1,11 @@
-"""The benchmark's analytic FLOP model agrees with torch's FLOP counter (math SDPA) on a tiny SimVLA."""
+"""The benchmark's analytic FLOP model agrees with torch's FLOP counter (math SDPA) on a tiny SimVLA; its tables."""
 
 import pytest
 import torch
 from conftest import make_batch, make_config
 
 from lerobot_policy_simvla import SimVLAPolicy
-from lerobot_policy_simvla.bench import counted_flops, simvla_flops
+from lerobot_policy_simvla.bench import counted_flops, memory_table, simvla_flops
 
 
 @pytest.mark.parametrize("context_attends_actions", [True, False])
@@ -36,3 +36,15 @@ def test_counted_flops_sees_attention():
     q = torch.randn(1, 2, 16, 8)
     flops, _ = counted_flops(lambda: torch.nn.functional.scaled_dot_product_attention(q, q, q))
     assert flops == 4 * 16 * 16 * 8 * 2  # QKᵀ + A·V over 2 heads of width 8
+
+
+def test_memory_table_ratios_are_against_the_first_row_that_fit():
+    train = {("SimVLA-L", "fp32", ()): {"status": "OOM", "mem_cap_gb": 19.0},
+             ("SimVLA-L", "fp32", ("checkpointing",)): {"status": "ok", "step_median_s": 60.0,
+                                                         "optimizer_median_s": 3.0, "peak_gb": 16.0},
+             ("SimVLA-L", "fp32", ("checkpointing", "fused AdamW")): {"status": "ok", "step_median_s": 45.0,
+                                                                       "optimizer_median_s": 1.0, "peak_gb": 12.0}}
+    rows = memory_table(train).splitlines()[2:]
+    assert rows[0].split(" | ")[2:5] == ["none", "OOM", "—"] and "> 19.0" in rows[0]
+    assert "checkpointing (ref)" in rows[1] and rows[1].endswith("| 1.00× | 1.00× |")
+    assert rows[2].endswith("| 0.75× | 0.75× |")

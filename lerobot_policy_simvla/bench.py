@@ -40,6 +40,7 @@ os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 import argparse  # noqa: E402
 import contextlib  # noqa: E402
 import gc  # noqa: E402
+import itertools  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
 import resource  # noqa: E402
@@ -65,6 +66,7 @@ SIMVLA_VARIANTS = {
     "SimVLA-S cuda-graph": dict(head_size="small", cuda_graph=True),  # --device cuda only
     "SimVLA-L cuda-graph": dict(head_size="large", cuda_graph=True),
 }
+CUDA_ONLY = {lb for lb, overrides in SIMVLA_VARIANTS.items() if overrides.get("cuda_graph")}
 BASELINES = ("SmolVLA", "X-VLA")
 # Training-memory options (`--memory-options`), each a set of SimVLA config overrides; same math.
 MEMORY_OPTIONS = {"checkpointing": dict(gradient_checkpointing=True), "fused AdamW": dict(optimizer_fused=True)}
@@ -352,7 +354,7 @@ def run_inference(labels, device, assets, repeats, log) -> dict:
             row = rows[label]
             if precision == "bf16":
                 row["bf16_mode"] = set_bf16(label, policies[label][0])
-            if precision == "fp32" and "cuda-graph" not in label:  # a graph replay dispatches no ops to count
+            if precision == "fp32" and label not in CUDA_ONLY:  # a graph replay dispatches no ops to count
                 flops, out = counted_flops(lambda label=label: chunk(label))
                 row["flop_counted"] = flops
             else:
@@ -578,10 +580,12 @@ def main(argv=None):
         parser.error("--device cuda: no CUDA device visible")
     repeats = args.repeats or (1 if args.quick else 5)
     steps, warmup = args.train_steps or (1 if args.quick else 2), not args.quick
-    labels = [lb for lb in [*SIMVLA_VARIANTS, *BASELINES] if "cuda-graph" not in lb or args.device == "cuda"]
+    if args.memory_options and args.skip_train:
+        parser.error("--memory-options only trains: drop --skip-train")
+    labels = [lb for lb in [*SIMVLA_VARIANTS, *BASELINES] if lb not in CUDA_ONLY or args.device == "cuda"]
     not_trained = {lb: "trains like its concat row (same layers and tokens, only the attention mask differs)"
                    for lb in labels if "prefix-cache" in lb}
-    not_trained.update({lb: "an inference path" for lb in labels if "cuda-graph" in lb})
+    not_trained.update({lb: "an inference path" for lb in labels if lb in CUDA_ONLY})
     if args.skip_train:
         jobs, not_trained = [], dict.fromkeys(labels, "--skip-train")
     elif args.quick:
@@ -590,8 +594,7 @@ def main(argv=None):
     else:
         jobs = [(lb, p, ()) for p in ("fp32", "bf16") for lb in labels if lb not in not_trained]
     if args.memory_options:
-        names = list(MEMORY_OPTIONS)
-        combos = [()] + [(n,) for n in names] + [tuple(names)]
+        combos = [c for k in range(len(MEMORY_OPTIONS) + 1) for c in itertools.combinations(MEMORY_OPTIONS, k)]
         jobs = [(PAPER_DEFAULT, p, c) for p in ("fp32", "bf16") for c in combos]
     t0 = time.perf_counter()
 

@@ -5,9 +5,8 @@ Citations: §x = paper section, T6 = Table 6 (ablations, defaults row), T7 = Tab
 Fields marked FIX deliberately differ from the authors' code; the value reproducing upstream is given.
 """
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
-import torch
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, OptimizerConfig
 from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig, CosineDecayWithWarmupSchedulerConfig
@@ -25,10 +24,7 @@ class FusedAdamWConfig(AdamWConfig):
     """AdamW with torch's fused kernel (CUDA and CPU): the same update rule as one fused op over all of a
     group's tensors, instead of a Python loop of elementwise ops (with their temporaries) per parameter."""
 
-    def build(self, params):
-        kwargs = asdict(self)
-        kwargs.pop("grad_clip_norm")
-        return torch.optim.AdamW(params, fused=True, **kwargs)
+    fused: bool = True  # AdamWConfig.build passes every field on to torch.optim.AdamW
 
 
 @PreTrainedConfig.register_subclass("simvla")

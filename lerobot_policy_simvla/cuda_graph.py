@@ -16,13 +16,14 @@ from torch.utils import _pytree as pytree
 from .action_head import Context
 
 pytree.register_dataclass(Context)  # so the per-chunk context flattens into its tensors
+WARMUP_ITERS = 2  # eager runs on a side stream before capture (cuBLAS handles, SDPA kernel choice)
 
 
 class CUDAGraphed:
     """`fn(*args)` → tensor, replayed from a CUDA graph; args are pytrees of CUDA tensors (None allowed)."""
 
-    def __init__(self, fn: Callable[..., torch.Tensor], weights: nn.Module, warmup_iters: int = 2):
-        self.fn, self.weights, self.warmup_iters = fn, weights, warmup_iters
+    def __init__(self, fn: Callable[..., torch.Tensor], weights: nn.Module):
+        self.fn, self.weights = fn, weights
         self._graphs: dict = {}
 
     def __call__(self, *args) -> torch.Tensor:
@@ -43,10 +44,10 @@ class CUDAGraphed:
         args = pytree.tree_unflatten(static_in, spec)
         # Autocast's weight-cast cache must stay off inside a graph (its tensors would be freed after capture).
         cast = torch.autocast("cuda", dtype=torch.get_autocast_dtype("cuda"), enabled=autocast, cache_enabled=False)
-        side = torch.cuda.Stream()  # warm-up (cuBLAS handles, SDPA kernel choice) off the capturing stream
+        side = torch.cuda.Stream()
         side.wait_stream(torch.cuda.current_stream())
         with torch.cuda.stream(side), cast:
-            for _ in range(self.warmup_iters):
+            for _ in range(WARMUP_ITERS):
                 self.fn(*args)
         torch.cuda.current_stream().wait_stream(side)
         graph = torch.cuda.CUDAGraph()

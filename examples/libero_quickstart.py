@@ -1,8 +1,11 @@
-"""Offline quick-start: scripted LIBERO demos → a small SimVLA trained with lerobot-train → lerobot-eval in LIBERO.
+"""Offline quick-start: scripted LIBERO demos → a small SimVLA trained with lerobot-train →
+lerobot-eval in LIBERO.
 
     python examples/libero_quickstart.py                 # the default run (about 21 min on a 2-core CPU)
-    python examples/libero_quickstart.py --episodes 2 --steps 20 --eval-episodes 1 --episode-length 30  # smoke test
-    python examples/libero_quickstart.py --out outputs/qs_prefix --policy.context_attends_actions=false  # any --policy.* flag
+    # smoke test:
+    python examples/libero_quickstart.py --episodes 2 --steps 20 --eval-episodes 1 --episode-length 30
+    # any --policy.* flag:
+    python examples/libero_quickstart.py --out outputs/qs_prefix --policy.context_attends_actions=false
 
 Everything lands in --out: dataset/, tiny_vlm/, train/ (checkpoints), eval/ (videos, eval_info.json) and
 summary.json. Without internet the VLM is a random-init SmolVLM of the real architecture at tiny width
@@ -47,16 +50,22 @@ def main(argv=None) -> dict:
     p.add_argument("--steps", type=int, default=2000, help="lerobot-train steps")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--eval-episodes", type=int, default=5)
-    p.add_argument("--episode-length", type=int, default=200, help="eval step budget (LeRobot's spatial default: 280)")
-    p.add_argument("--vlm", default=None, help="VLM hub id or dir (default: a tiny random SmolVLM built offline)")
+    p.add_argument(
+        "--episode-length", type=int, default=200, help="eval step budget (LeRobot's spatial default: 280)"
+    )
+    p.add_argument(
+        "--vlm", default=None, help="VLM hub id or dir (default: a tiny random SmolVLM built offline)"
+    )
     p.add_argument("--load-vlm-weights", action="store_true", help="load --vlm's pretrained weights")
     args, train_overrides = p.parse_known_args(argv)
     if any(not a.startswith("--policy.") for a in train_overrides):
-        p.error(f"unknown arguments {train_overrides}: only --policy.* overrides are passed on to lerobot-train")
+        p.error(
+            f"unknown arguments {train_overrides}: only --policy.* overrides are passed on to lerobot-train"
+        )
 
-    from lerobot_policy_simvla.libero.offline import prepare_offline_libero
-    from lerobot_policy_simvla.libero.record import DEFAULT_REPO_ID
-    from lerobot_policy_simvla.offline_vlm import build_tiny_smolvlm
+    from lerobot_policy_simvla.dataset_tools.libero.offline import prepare_offline_libero
+    from lerobot_policy_simvla.dataset_tools.libero.record import DEFAULT_REPO_ID
+    from lerobot_policy_simvla.tools.offline_vlm import build_tiny_smolvlm
 
     out = args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -70,9 +79,21 @@ def main(argv=None) -> dict:
     if not (dataset / "meta" / "info.json").exists():
         # in its own process, so the simulator's threads end with it; demos start after the init states
         # lerobot-eval uses (episode i -> init state i), so the eval starts are unseen
-        run([sys.executable, "-m", "lerobot_policy_simvla.libero.record", f"--root={dataset}",
-             f"--episodes={args.episodes}", f"--height={IMAGE}", f"--width={IMAGE}", "--images",
-             f"--max-failures={args.episodes}", f"--first-init-state={args.eval_episodes}"], out / "record.log")
+        run(
+            [
+                sys.executable,
+                "-m",
+                "lerobot_policy_simvla.dataset_tools.libero.record",
+                f"--root={dataset}",
+                f"--episodes={args.episodes}",
+                f"--height={IMAGE}",
+                f"--width={IMAGE}",
+                "--images",
+                f"--max-failures={args.episodes}",
+                f"--first-init-state={args.eval_episodes}",
+            ],
+            out / "record.log",
+        )
     else:
         print(f"reusing {dataset}")
     times["record_s"] = round(time.monotonic() - t)
@@ -81,36 +102,73 @@ def main(argv=None) -> dict:
     vlm = args.vlm or str(build_tiny_smolvlm(out / "tiny_vlm"))
     train = out / "train"
     if not (train / "checkpoints" / "last").exists():
-        run([str(BIN / "lerobot-train"), "--policy.type=simvla", f"--dataset.repo_id={DEFAULT_REPO_ID}",
-             f"--dataset.root={dataset}", "--dataset.video_backend=pyav", f"--policy.vlm_model_name={vlm}",
-             f"--policy.load_vlm_weights={str(args.load_vlm_weights).lower()}",
-             # a small head, small images and a higher LR so that it trains on a CPU in minutes
-             *([] if args.load_vlm_weights else ["--policy.image_size=64"]),
-             "--policy.head_hidden_size=256", "--policy.head_depth=4", "--policy.head_num_heads=4",
-             "--policy.optimizer_lr=1e-3", "--policy.device=cpu", "--policy.push_to_hub=false",
-             f"--steps={args.steps}", f"--batch_size={args.batch_size}", f"--save_freq={args.steps}",
-             "--log_freq=100", "--num_workers=0", "--wandb.enable=false", f"--output_dir={train}",
-             *train_overrides],
-            out / "train.log")
+        run(
+            [
+                str(BIN / "lerobot-train"),
+                "--policy.type=simvla",
+                f"--dataset.repo_id={DEFAULT_REPO_ID}",
+                f"--dataset.root={dataset}",
+                "--dataset.video_backend=pyav",
+                f"--policy.vlm_model_name={vlm}",
+                f"--policy.load_vlm_weights={str(args.load_vlm_weights).lower()}",
+                # a small head, small images and a higher LR so that it trains on a CPU in minutes
+                *([] if args.load_vlm_weights else ["--policy.image_size=64"]),
+                "--policy.head_hidden_size=256",
+                "--policy.head_depth=4",
+                "--policy.head_num_heads=4",
+                "--policy.optimizer_lr=1e-3",
+                "--policy.device=cpu",
+                "--policy.push_to_hub=false",
+                f"--steps={args.steps}",
+                f"--batch_size={args.batch_size}",
+                f"--save_freq={args.steps}",
+                "--log_freq=100",
+                "--num_workers=0",
+                "--wandb.enable=false",
+                f"--output_dir={train}",
+                *train_overrides,
+            ],
+            out / "train.log",
+        )
     times["train_s"] = round(time.monotonic() - t)
 
     t = stage(f"3/3 evaluate with lerobot-eval in LIBERO ({args.eval_episodes} episodes)")
     evaluation = out / "eval"
-    run([str(BIN / "lerobot-eval"), f"--policy.path={train}/checkpoints/last/pretrained_model",
-         "--env.type=libero", "--env.task=libero_spatial", "--env.task_ids=[0]",
-         f"--env.observation_height={IMAGE}", f"--env.observation_width={IMAGE}",
-         f"--env.episode_length={args.episode_length}", f"--eval.n_episodes={args.eval_episodes}",
-         "--eval.batch_size=1", "--eval.use_async_envs=false", f"--output_dir={evaluation}"], out / "eval.log")
+    run(
+        [
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={train}/checkpoints/last/pretrained_model",
+            "--env.type=libero",
+            "--env.task=libero_spatial",
+            "--env.task_ids=[0]",
+            f"--env.observation_height={IMAGE}",
+            f"--env.observation_width={IMAGE}",
+            f"--env.episode_length={args.episode_length}",
+            f"--eval.n_episodes={args.eval_episodes}",
+            "--eval.batch_size=1",
+            "--eval.use_async_envs=false",
+            f"--output_dir={evaluation}",
+        ],
+        out / "eval.log",
+    )
     times["eval_s"] = round(time.monotonic() - t)
 
     overall = json.loads((evaluation / "eval_info.json").read_text())["overall"]
-    summary = {"success_rate_pct": overall["pc_success"], "eval_episodes": overall["n_episodes"], **times,
-               "dataset": str(dataset), "checkpoint": str(train / "checkpoints" / "last" / "pretrained_model"),
-               "eval_info": str(evaluation / "eval_info.json")}
+    summary = {
+        "success_rate_pct": overall["pc_success"],
+        "eval_episodes": overall["n_episodes"],
+        **times,
+        "dataset": str(dataset),
+        "checkpoint": str(train / "checkpoints" / "last" / "pretrained_model"),
+        "eval_info": str(evaluation / "eval_info.json"),
+    }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    print(f"\nSimVLA on libero_spatial task 0: {overall['pc_success']:.0f}% success over {overall['n_episodes']} "
-          f"episodes | record {times['record_s']}s, train {times['train_s']}s, eval {times['eval_s']}s\n"
-          f"artifacts in {out}")
+    print(
+        f"\nSimVLA on libero_spatial task 0: {overall['pc_success']:.0f}% success "
+        f"over {overall['n_episodes']} "
+        f"episodes | record {times['record_s']}s, train {times['train_s']}s, eval {times['eval_s']}s\n"
+        f"artifacts in {out}"
+    )
     return summary
 
 

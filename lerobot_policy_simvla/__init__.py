@@ -1,4 +1,4 @@
-"""SimVLA as a LeRobot policy plugin. Importing registers the `simvla` policy type."""
+"""SimVLA as a LeRobot policy plugin. Importing registers the `simvla` policy type and the env types."""
 
 from . import envs  # noqa: F401  registers the env types dataset_replay and libero_pro
 from .configuration_simvla import SimVLAConfig

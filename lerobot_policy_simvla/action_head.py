@@ -1,13 +1,13 @@
-"""The SimVLA action transformer (paper §3.2): a vanilla pre-LN transformer that maps
+"""The SimVLA action transformer v_θ (paper §3.2): a vanilla pre-LN transformer that maps
 (VLM tokens Z_t, proprio s_t, flow time t, noised chunk x_t) to a flow-matching velocity.
 
-Three ways to inject the condition (paper §4.1 "Information injection", Table 6):
-  concat           [action tokens | projected Z_t] in one self-attention sequence (default, authors' layout);
+Three ways to inject the condition (Table 6, "Condition injection"):
+  concat           [action tokens | projected Z_t] in one self-attention sequence (default; the authors');
   cross_attention  action tokens self-attend, then cross-attend to projected Z_t;
-  adaln            DiT blocks modulated by time + pooled Z_t + proprio (zero-init applied, unlike upstream).
+  adaln            DiT blocks modulated by time + pooled Z_t + proprio (zero-init kept, unlike the authors').
 
 `encode_context` does everything that depends only on the observation, once per chunk;
-`velocity` is what the Euler loop calls.
+`velocity` is what each Euler step calls.
 """
 
 from dataclasses import dataclass
@@ -17,20 +17,19 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-CONDITIONING_MODES = ("concat", "cross_attention", "adaln")
-
 
 def time_embedding(t: torch.Tensor, dim: int, max_period: float = 100.0) -> torch.Tensor:
-    """Sinusoid of the raw flow time t in [0, 1]: [cos(t·f_k), sin(t·f_k)], f_k = max_period^(−k/(dim/2))."""
+    """Sinusoid of the raw flow time t (B,) in [0, 1] → (B, dim): [cos(t·f_k), sin(t·f_k)],
+    f_k = max_period^(−k/(dim/2)) (the authors' embedding, cos first)."""
     half = dim // 2
     freqs = max_period ** (-torch.arange(half, device=t.device, dtype=torch.float32) / half)
-    angles = t.float()[:, None] * freqs[None]
+    angles = t.float()[:, None] * freqs[None]  # (B, half)
     return torch.cat([angles.cos(), angles.sin()], dim=-1)
 
 
 class Attention(nn.Module):
     """Multi-head attention on SDPA. Queries from x; keys/values from x, or from `context` (cross-attention),
-    optionally extended with precomputed `extra_kv` (the cached context of the prefix-cache variant)."""
+    extended with `context_kv` when given (the cached context stream of the prefix-cache variant)."""
 
     def __init__(self, dim: int, num_heads: int, dropout: float, cross: bool = False):
         super().__init__()
@@ -45,18 +44,26 @@ class Attention(nn.Module):
         b, s, _ = x.shape
         return x.view(b, s, n, self.num_heads, -1).permute(2, 0, 3, 1, 4)  # (n, B, heads, S, head_dim)
 
-    def forward(self, x, key_mask=None, context=None, extra_kv=None):
+    def self_qkv(self, x: torch.Tensor) -> torch.Tensor:
+        return self._heads(self.qkv(x), 3)  # (3, B, heads, S, head_dim)
+
+    def attend(self, q, k, v, key_mask=None) -> torch.Tensor:
+        """q (B, heads, S_q, hd), k/v (B, heads, S_k, hd), key_mask (B, S_k) True = attend → (B, S_q, dim)."""
+        mask = None if key_mask is None else key_mask[:, None, None, :]
+        out = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0
+        )
+        return self.proj(out.transpose(1, 2).flatten(2))
+
+    def forward(self, x, key_mask=None, context=None, context_kv=None):
         if self.cross:
             q = self._heads(self.q(x), 1)[0]
             k, v = self._heads(self.kv(context), 2)
         else:
-            q, k, v = self._heads(self.qkv(x), 3)
-        if extra_kv is not None:
-            k, v = torch.cat([k, extra_kv[0]], dim=2), torch.cat([v, extra_kv[1]], dim=2)
-        mask = None if key_mask is None else key_mask[:, None, None, :]
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask,
-                                             dropout_p=self.dropout if self.training else 0.0)
-        return self.proj(out.transpose(1, 2).flatten(2)), (k, v)
+            q, k, v = self.self_qkv(x)
+        if context_kv is not None:
+            k, v = torch.cat([k, context_kv[0]], dim=2), torch.cat([v, context_kv[1]], dim=2)
+        return self.attend(q, k, v, key_mask)
 
 
 class MLP(nn.Module):
@@ -77,14 +84,22 @@ class Block(nn.Module):
         self.norm1, self.norm2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
         self.attn, self.mlp = Attention(dim, num_heads, dropout), MLP(dim, mlp_ratio, dropout)
         if cross:
-            self.norm_cross, self.cross_attn = nn.LayerNorm(dim), Attention(dim, num_heads, dropout, cross=True)
+            self.norm_cross, self.cross_attn = (
+                nn.LayerNorm(dim),
+                Attention(dim, num_heads, dropout, cross=True),
+            )
 
-    def forward(self, x, key_mask=None, extra_kv=None, context=None, context_mask=None):
-        h, kv = self.attn(self.norm1(x), key_mask=key_mask, extra_kv=extra_kv)
-        x = x + h
+    def forward(self, x, key_mask=None, context_kv=None, context=None, context_mask=None):
+        x = x + self.attn(self.norm1(x), key_mask=key_mask, context_kv=context_kv)
         if context is not None:
-            x = x + self.cross_attn(self.norm_cross(x), key_mask=context_mask, context=context)[0]
-        return x + self.mlp(self.norm2(x)), kv
+            x = x + self.cross_attn(self.norm_cross(x), key_mask=context_mask, context=context)
+        return x + self.mlp(self.norm2(x))
+
+    def forward_keeping_kv(self, x, key_mask=None):
+        """Self-attention-only forward that also returns this layer's (k, v): the prefix cache keeps them."""
+        q, k, v = self.attn.self_qkv(self.norm1(x))
+        x = x + self.attn.attend(q, k, v, key_mask)
+        return x + self.mlp(self.norm2(x)), (k, v)
 
 
 class AdaLNBlock(nn.Module):
@@ -98,34 +113,48 @@ class AdaLNBlock(nn.Module):
         self.modulation = nn.Linear(dim, 6 * dim)
 
     def forward(self, x, cond):
-        s1, c1, g1, s2, c2, g2 = self.modulation(F.silu(cond))[:, None].chunk(6, dim=-1)
-        x = x + g1 * self.attn(self.norm1(x) * (1 + c1) + s1)[0]
-        return x + g2 * self.mlp(self.norm2(x) * (1 + c2) + s2)
+        shift_attn, scale_attn, gate_attn, shift_mlp, scale_mlp, gate_mlp = self.modulation(F.silu(cond))[
+            :, None
+        ].chunk(6, dim=-1)  # each (B, 1, dim)
+        x = x + gate_attn * self.attn(self.norm1(x) * (1 + scale_attn) + shift_attn)
+        return x + gate_mlp * self.mlp(self.norm2(x) * (1 + scale_mlp) + shift_mlp)
 
 
 @dataclass
-class Context:
-    """Observation-only quantities, computed once per chunk and reused by every Euler step."""
+class ObservationContext:
+    """What the head needs from one observation, computed once per chunk and reused by every Euler step."""
 
-    tokens: torch.Tensor | None  # projected Z_t (+ position embedding in concat mode)
+    tokens: torch.Tensor | None  # projected Z_t (B, L, hidden) (+ position embedding in concat mode)
     # True = attend, over the keys the action queries see: (B, L) context tokens (cross_attention) or
     # (B, H + L) [actions | context] (concat); None = attend to everything
     mask: torch.Tensor | None
     state: torch.Tensor  # normalised proprio (B, d_s)
-    cond: torch.Tensor | None = None  # adaln: pooled-context + proprio part of the condition
+    cond: torch.Tensor | None = None  # adaln: pooled-context + proprio part of the condition (B, hidden)
     layer_kv: list | None = None  # prefix cache: per-layer (k, v) of the context stream
 
 
 class ActionHead(nn.Module):
-    def __init__(self, *, action_dim, state_dim, context_dim, chunk_size, hidden_size, depth, num_heads,
-                 mlp_ratio=4.0, dropout=0.1, time_dim=32, max_len=512, conditioning="concat",
-                 context_attends_actions=True):
+    def __init__(
+        self,
+        *,
+        action_dim,
+        state_dim,
+        context_dim,
+        chunk_size,
+        hidden_size,
+        depth,
+        num_heads,
+        mlp_ratio=4.0,
+        dropout=0.1,
+        time_dim=32,
+        max_len=512,
+        conditioning="concat",
+        context_attends_actions=True,
+    ):
         super().__init__()
-        if conditioning not in CONDITIONING_MODES:
-            raise ValueError(f"conditioning must be one of {CONDITIONING_MODES}, got {conditioning!r}")
-        if hidden_size % num_heads:
-            raise ValueError(f"hidden_size {hidden_size} is not divisible by num_heads {num_heads}")
         self.conditioning, self.chunk_size, self.time_dim = conditioning, chunk_size, time_dim
+        # False (concat only): the context stream never sees the actions, so it runs through the blocks once
+        # per chunk and each Euler step reuses its per-layer keys/values (the "prefix cache" variant).
         self.context_attends_actions, self.max_len = context_attends_actions, max_len
         adaln = conditioning == "adaln"
         token_in = action_dim if adaln else action_dim + state_dim + time_dim
@@ -133,20 +162,26 @@ class ActionHead(nn.Module):
         self.context_proj = nn.Linear(context_dim, hidden_size)
         self.pos_emb = nn.Parameter(torch.zeros(1, max_len, hidden_size))
         if adaln:
-            self.time_mlp = nn.Sequential(nn.Linear(time_dim, hidden_size), nn.SiLU(), nn.Linear(hidden_size, hidden_size))
+            self.time_mlp = nn.Sequential(
+                nn.Linear(time_dim, hidden_size), nn.SiLU(), nn.Linear(hidden_size, hidden_size)
+            )
             self.state_proj = nn.Linear(state_dim, hidden_size)
-            self.blocks = nn.ModuleList(AdaLNBlock(hidden_size, num_heads, mlp_ratio, dropout) for _ in range(depth))
+            self.blocks = nn.ModuleList(
+                AdaLNBlock(hidden_size, num_heads, mlp_ratio, dropout) for _ in range(depth)
+            )
             self.norm = nn.LayerNorm(hidden_size, elementwise_affine=False)
             self.final_modulation = nn.Linear(hidden_size, 2 * hidden_size)
         else:
             cross = conditioning == "cross_attention"
-            self.blocks = nn.ModuleList(Block(hidden_size, num_heads, mlp_ratio, dropout, cross) for _ in range(depth))
+            self.blocks = nn.ModuleList(
+                Block(hidden_size, num_heads, mlp_ratio, dropout, cross) for _ in range(depth)
+            )
             self.norm = nn.LayerNorm(hidden_size)
         self.action_decoder = nn.Linear(hidden_size, action_dim)
         self.gradient_checkpointing = False  # recompute block activations in backward: less memory, same math
         self._init_weights()
 
-    def _run(self, block, *args, **kwargs):
+    def _call_block(self, block, *args, **kwargs):
         if self.gradient_checkpointing and self.training and torch.is_grad_enabled():
             return checkpoint(block, *args, use_reentrant=False, **kwargs)
         return block(*args, **kwargs)
@@ -157,61 +192,71 @@ class ActionHead(nn.Module):
                 nn.init.xavier_uniform_(m.weight)
                 nn.init.zeros_(m.bias)
         nn.init.normal_(self.pos_emb, std=0.02)
-        if self.conditioning == "adaln":  # after xavier: the upstream bug was doing it the other way round
+        if self.conditioning == "adaln":  # after xavier: the authors' bug was doing it the other way round
             for m in [b.modulation for b in self.blocks] + [self.final_modulation]:
                 nn.init.zeros_(m.weight)
                 nn.init.zeros_(m.bias)
 
-    @property
-    def uses_prefix_cache(self) -> bool:
-        return self.conditioning == "concat" and not self.context_attends_actions
-
-    def encode_context(self, z: torch.Tensor, z_mask: torch.Tensor | None, state: torch.Tensor) -> Context:
-        """Project Z_t (B, L, context_dim) once; z_mask (B, L) True for real tokens or None."""
-        tokens = self.context_proj(z)
+    def encode_context(
+        self, z: torch.Tensor, z_mask: torch.Tensor | None, state: torch.Tensor
+    ) -> ObservationContext:
+        """Project Z_t (B, L, context_dim) once; z_mask (B, L) True for real tokens, or None."""
+        tokens = self.context_proj(z)  # (B, L, hidden)
         if self.conditioning == "adaln":
-            w = torch.ones(z.shape[:2], device=z.device, dtype=tokens.dtype) if z_mask is None else z_mask.to(tokens.dtype)
-            pooled = (tokens * w[..., None]).sum(1) / w.sum(1, keepdim=True).clamp_min(1.0)
-            return Context(None, None, state, cond=pooled + self.state_proj(state))
+            w = (
+                torch.ones(z.shape[:2], device=z.device, dtype=tokens.dtype)
+                if z_mask is None
+                else z_mask.to(tokens.dtype)
+            )
+            pooled = (tokens * w[..., None]).sum(1) / w.sum(1, keepdim=True).clamp_min(1.0)  # (B, hidden)
+            return ObservationContext(None, None, state, cond=pooled + self.state_proj(state))
         if self.conditioning == "cross_attention":
-            return Context(tokens, z_mask, state)
+            return ObservationContext(tokens, z_mask, state)
         n = self.chunk_size + tokens.shape[1]
         if n > self.max_len:
-            raise ValueError(f"action head sequence of {n} tokens (chunk {self.chunk_size} + {tokens.shape[1]} VLM "
-                             f"tokens) exceeds max_len {self.max_len}: use fewer/smaller views or raise head_max_len")
-        tokens = tokens + self.pos_emb[:, self.chunk_size:n]
-        key_mask = None if z_mask is None else torch.cat([z_mask.new_ones(z.shape[0], self.chunk_size), z_mask], 1)
-        ctx = Context(tokens, key_mask, state)
-        if self.uses_prefix_cache:  # context stream never sees the actions: run it through the blocks once
+            raise ValueError(
+                f"action head sequence of {n} tokens (chunk {self.chunk_size} + {tokens.shape[1]} VLM "
+                f"tokens) exceeds max_len {self.max_len}: use fewer/smaller views or raise head_max_len"
+            )
+        tokens = (
+            tokens + self.pos_emb[:, self.chunk_size : n]
+        )  # context positions follow the H action positions
+        key_mask = (
+            None if z_mask is None else torch.cat([z_mask.new_ones(z.shape[0], self.chunk_size), z_mask], 1)
+        )
+        ctx = ObservationContext(tokens, key_mask, state)  # key_mask (B, H + L)
+        if not self.context_attends_actions:  # run the context stream through the blocks once, keep (k, v)
             ctx.layer_kv, h = [], tokens
             for blk in self.blocks:
-                h, kv = self._run(blk, h, key_mask=z_mask)
+                h, kv = self._call_block(blk.forward_keeping_kv, h, key_mask=z_mask)
                 ctx.layer_kv.append(kv)
         return ctx
 
-    def velocity(self, ctx: Context, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    def velocity(self, ctx: ObservationContext, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """Predicted velocity (B, H, d_a) for noised chunk x_t (B, H, d_a) at flow time t (B,)."""
         b, h, _ = x_t.shape
-        temb = time_embedding(t, self.time_dim).to(x_t.dtype)
+        temb = time_embedding(t, self.time_dim).to(x_t.dtype)  # (B, time_dim)
         if self.conditioning == "adaln":
-            cond = ctx.cond + self.time_mlp(temb)
+            cond = ctx.cond + self.time_mlp(temb)  # (B, hidden)
             x = self.action_encoder(x_t) + self.pos_emb[:, :h]
             for blk in self.blocks:
-                x = self._run(blk, x, cond)
+                x = self._call_block(blk, x, cond)
             shift, scale = self.final_modulation(F.silu(cond))[:, None].chunk(2, dim=-1)
             return self.action_decoder(self.norm(x) * (1 + scale) + shift)
-        per_token = torch.cat([x_t, ctx.state[:, None].expand(b, h, -1).to(x_t.dtype),
-                               temb[:, None].expand(b, h, -1)], dim=-1)
-        x = self.action_encoder(per_token) + self.pos_emb[:, :h]
+        # proprio and time broadcast to every action token (the authors' layout): (B, H, d_a + d_s + time_dim)
+        per_token = torch.cat(
+            [x_t, ctx.state[:, None].expand(b, h, -1).to(x_t.dtype), temb[:, None].expand(b, h, -1)], dim=-1
+        )
+        x = self.action_encoder(per_token) + self.pos_emb[:, :h]  # (B, H, hidden)
         if self.conditioning == "cross_attention":
             for blk in self.blocks:
-                x = self._run(blk, x, context=ctx.tokens, context_mask=ctx.mask)[0]
-        elif self.uses_prefix_cache:
+                x = self._call_block(blk, x, context=ctx.tokens, context_mask=ctx.mask)
+        elif not self.context_attends_actions:
             for blk, kv in zip(self.blocks, ctx.layer_kv, strict=True):
-                x = self._run(blk, x, key_mask=ctx.mask, extra_kv=kv)[0]
+                x = self._call_block(blk, x, key_mask=ctx.mask, context_kv=kv)
         else:
-            x = torch.cat([x, ctx.tokens], dim=1)
+            x = torch.cat([x, ctx.tokens], dim=1)  # (B, H + L, hidden)
             for blk in self.blocks:
-                x = self._run(blk, x, key_mask=ctx.mask)[0]
+                x = self._call_block(blk, x, key_mask=ctx.mask)
             x = x[:, :h]
-        return self.action_decoder(self.norm(x))
+        return self.action_decoder(self.norm(x))  # (B, H, d_a)

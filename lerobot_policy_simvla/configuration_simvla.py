@@ -1,8 +1,9 @@
 """SimVLA configuration. Every paper knob is a field with the paper's default.
 
-Citations: §x = paper section, T6 = Table 6 (ablations, defaults row), T7 = Table 7 (LIBERO recipe),
-"ref" = ../shared/reference/simvla_reference_code.md (what the authors' code does).
-Fields marked FIX deliberately differ from the authors' code; the value reproducing upstream is given.
+Citations: §x = paper section, T6 = Table 6 (ablations, defaults row), T7 = Table 7 (simulation recipe),
+T8 = Table 8 (Galaxea recipe), "authors" = the authors' public code where the paper is silent
+(docs/paper_to_code.md lists each such fact). Fields marked FIX deliberately differ from the authors'
+code; the value that reproduces theirs is given.
 """
 
 from dataclasses import dataclass, field
@@ -11,9 +12,8 @@ from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, OptimizerConfig
 from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig, CosineDecayWithWarmupSchedulerConfig
 
-from .action_head import CONDITIONING_MODES
-
-HEAD_PRESETS = {"small": (768, 12, 12), "large": (1024, 24, 16)}  # (hidden, depth, heads), §4.1
+CONDITIONING_MODES = ("concat", "cross_attention", "adaln")  # T6 "Condition injection"
+HEAD_PRESETS = {"small": (768, 12, 12), "large": (1024, 24, 16)}  # (hidden, depth, heads), T6
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -30,55 +30,61 @@ class FusedAdamWConfig(AdamWConfig):
 @PreTrainedConfig.register_subclass("simvla")
 @dataclass
 class SimVLAConfig(PreTrainedConfig):
-    # --- observation / action layout -------------------------------------------------------------
-    n_obs_steps: int = 1  # a single observation o_t (§3.1)
+    # --- observation / action layout (one observation o_t: LeRobot's n_obs_steps = 1, §3.1) -----------
     chunk_size: int = 10  # action chunk horizon H (T6 default, T7 LIBERO)
-    n_action_steps: int = 5  # executed before re-planning (ref §7: authors' LIBERO receding horizon)
+    n_action_steps: int = 5  # executed before re-planning (authors: LIBERO receding horizon, §3.3)
     # Cameras in the order the VLM sees them; None = every VISUAL input feature in input order.
     camera_keys: list[str] | None = None
-    state_key: str = "observation.state"  # proprio s_t; multi-key robots: see keys.py (merge tool)
+    state_key: str = "observation.state"  # proprio s_t; multi-key robots: merge with simvla-merge-keys
     # [[key, dim], ...] of a merged action (simvla-merge-keys); read from the dataset when training on one.
     action_layout: list[tuple[str, int]] | None = None
     # Galaxea-style "中文@English" tasks: keep segment [task_segment] of task.split("@"); None = whole text.
     task_segment: int | None = None
-    default_task: str | None = None  # instruction for envs that give none (e.g. PushT); None = empty is an error
+    default_task: str | None = (
+        None  # instruction for envs that give none (e.g. PushT); None = empty is an error
+    )
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
             "VISUAL": NormalizationMode.IDENTITY,  # images use image_mean/std inside the policy
-            "STATE": NormalizationMode.MEAN_STD,  # T6: normalization on (QUANTILES selectable; IDENTITY = "off")
+            "STATE": NormalizationMode.MEAN_STD,  # T6: normalization on (QUANTILES selectable; IDENTITY: off)
             "ACTION": NormalizationMode.MEAN_STD,
         }
     )
-    normalization_eps: float = 1e-8  # added to std; authors use 1e-6 (ref §5)
+    normalization_eps: float = 1e-8  # added to std (LeRobot's); authors use 1e-6
 
     # --- VLM encoder E_φ (§3.1) --------------------------------------------------------------------
     vlm_model_name: str = "HuggingFaceTB/SmolVLM-500M-Instruct"  # hub id or local dir (T6 default backbone)
     load_vlm_weights: bool = True  # False: random init from the VLM's config (tests, offline)
     freeze_vlm: bool = False  # §3.1: the VLM is fine-tuned, not frozen, by default
-    image_size: int = 384  # ref §1 (36 tokens/view); must be a multiple of the backbone's patch grid
-    image_mean: tuple[float, float, float] = IMAGENET_MEAN  # ref §6: ImageNet stats, not SigLIP's 0.5
+    image_size: int = 384  # authors (36 tokens/view); must be a multiple of the backbone's patch grid
+    image_mean: tuple[float, float, float] = IMAGENET_MEAN  # authors: ImageNet stats, not SigLIP's 0.5
     image_std: tuple[float, float, float] = IMAGENET_STD
-    resize_interpolation: str = "bilinear"  # FIX: one mode for train and eval (upstream: bicubic train, bilinear serve)
-    tokenizer_max_length: int = 50  # ref §1: padding="max_length", max_length=50
-    mask_padding: bool = True  # FIX: mask text pads in the VLM and padded context in the head (upstream: False)
+    resize_interpolation: str = (
+        "bilinear"  # FIX: one mode for train and eval (upstream: bicubic train, bilinear serve)
+    )
+    tokenizer_max_length: int = 50  # authors: instructions padded/truncated to 50 tokens
+    mask_padding: bool = (
+        True  # FIX: mask text pads in the VLM and padded context in the head (upstream: False)
+    )
 
     # --- action head (§3.2) --------------------------------------------------------------------------
-    head_size: str = "large"  # T6 default: large (1024, 24, 16); "small" = (768, 12, 12)
-    head_hidden_size: int | None = None  # overrides of the preset, one by one
+    head_size: str = "large"  # preset, T6 default: large (1024, 24, 16); "small" = (768, 12, 12)
+    # The head's width / depth / attention heads: None = the preset's value (filled in at construction).
+    head_hidden_size: int | None = None
     head_depth: int | None = None
     head_num_heads: int | None = None
-    head_mlp_ratio: float = 4.0  # ref §2
-    head_dropout: float = 0.1  # ref §2 (attention and MLP)
-    head_time_dim: int = 32  # ref §2: 32-d sinusoid
-    head_max_len: int = 512  # ref §2: learned position embedding [1, 512, hidden]
+    head_mlp_ratio: float = 4.0  # authors
+    head_dropout: float = 0.1  # authors (attention and MLP)
+    head_time_dim: int = 32  # authors: 32-d sinusoid
+    head_max_len: int = 512  # authors: learned position embedding [1, 512, hidden]
     conditioning: str = "concat"  # T6: concat (default) | cross_attention | adaln
     # False = context tokens do not attend to action tokens, so their keys/values are computed once per
     # chunk (~6x fewer head FLOPs). Changes the model: not the paper's, off by default.
     context_attends_actions: bool = True
 
     # --- flow matching (§3.1) ------------------------------------------------------------------------
-    num_inference_steps: int = 10  # Euler steps (ref §3)
-    time_beta_alpha: float = 1.5  # t ~ Beta(1.5, 1)·0.999 + 0.001 (ref §3)
+    num_inference_steps: int = 10  # Euler steps (authors; §3.1 "a small number")
+    time_beta_alpha: float = 1.5  # t ~ Beta(1.5, 1)·0.999 + 0.001 (authors, the π0 sampler)
     time_min: float = 0.001
     noise_seed: int | None = None  # seed the inference noise per episode; None = global torch RNG
     action_target_offset: int = 0  # FIX: targets a[t..t+H-1]; upstream uses 1 (a[t+1..t+H])
@@ -87,14 +93,14 @@ class SimVLAConfig(PreTrainedConfig):
     optimizer_lr: float = 2e-4  # T6/T7
     vlm_lr_multiplier: float = 0.1  # T6: the VLM trains at 0.1 × lr (1.0 collapses LIBERO to 44 %)
     optimizer_betas: tuple[float, float] = (0.9, 0.95)  # T7
-    optimizer_eps: float = 1e-8  # ref §6
+    optimizer_eps: float = 1e-8  # authors
     optimizer_weight_decay: float = 0.0  # T7
-    optimizer_grad_clip_norm: float = 1.0  # ref §6
+    optimizer_grad_clip_norm: float = 1.0  # authors
     scheduler: str = "none"  # T6: none (cosine selectable)
     scheduler_warmup_steps: int = 0  # T6: 0 (1000 for Galaxea, T8)
     scheduler_decay_steps: int = 150_000  # cosine only: T7 training steps
     scheduler_decay_lr: float = 0.0  # cosine only: final lr
-    vlm_freeze_steps: int = 0  # ref §6: upstream trains only action encoder/decoder for the first 1000 steps
+    vlm_freeze_steps: int = 0  # authors train only the action encoder/decoder for their first 1000 steps
     train_seed: int | None = 0  # training noise/dropout seeded per step, so --resume continues exactly
     dtype: str = "bfloat16"  # T7: bf16 mixed precision in training (lerobot-train reads policy.dtype)
 
@@ -103,21 +109,37 @@ class SimVLAConfig(PreTrainedConfig):
     compile_head: bool = False  # torch.compile the head's velocity function
     cuda_graph: bool = False  # CUDA only: replay the whole Euler loop from one captured CUDA graph
     gradient_checkpointing: bool = False  # recompute VLM and head activations in backward: less memory
-    optimizer_fused: bool = False  # fused AdamW kernel (FusedAdamWConfig): same update, ~3x faster optimizer step
+    optimizer_fused: bool = (
+        False  # fused AdamW kernel (FusedAdamWConfig): same update, ~3x faster optimizer step
+    )
 
     def __post_init__(self):
         super().__post_init__()
         if self.head_size not in HEAD_PRESETS:
             raise ValueError(f"head_size must be one of {list(HEAD_PRESETS)}, got {self.head_size!r}")
+        preset = dict(
+            zip(
+                ("head_hidden_size", "head_depth", "head_num_heads"),
+                HEAD_PRESETS[self.head_size],
+                strict=True,
+            )
+        )
+        for name, value in preset.items():
+            if getattr(self, name) is None:
+                setattr(self, name, value)
         if self.conditioning not in CONDITIONING_MODES:
             raise ValueError(f"conditioning must be one of {CONDITIONING_MODES}, got {self.conditioning!r}")
         if not self.context_attends_actions and self.conditioning != "concat":
             raise ValueError("context_attends_actions=false only applies to conditioning='concat'")
-        if self.hidden_size % self.num_heads:
-            raise ValueError(f"head hidden size {self.hidden_size} is not divisible by {self.num_heads} heads: "
-                             "set --policy.head_hidden_size / --policy.head_num_heads so it is")
+        if self.head_hidden_size % self.head_num_heads:
+            raise ValueError(
+                f"head_hidden_size {self.head_hidden_size} is not divisible by head_num_heads "
+                f"{self.head_num_heads}: set --policy.head_hidden_size / --policy.head_num_heads so it is"
+            )
         if self.n_action_steps > self.chunk_size:
-            raise ValueError(f"n_action_steps ({self.n_action_steps}) cannot exceed chunk_size ({self.chunk_size})")
+            raise ValueError(
+                f"n_action_steps ({self.n_action_steps}) cannot exceed chunk_size ({self.chunk_size})"
+            )
         if self.n_action_steps < 1 or self.chunk_size < 1:
             raise ValueError("chunk_size and n_action_steps must be >= 1")
         if self.num_inference_steps < 1:
@@ -127,25 +149,16 @@ class SimVLAConfig(PreTrainedConfig):
         if self.scheduler not in ("none", "cosine"):
             raise ValueError(f"scheduler must be 'none' or 'cosine', got {self.scheduler!r}")
         if self.resize_interpolation not in ("bilinear", "bicubic"):
-            raise ValueError(f"resize_interpolation must be 'bilinear' or 'bicubic', got {self.resize_interpolation!r}")
+            raise ValueError(
+                f"resize_interpolation must be 'bilinear' or 'bicubic', got {self.resize_interpolation!r}"
+            )
         if self.cuda_graph and self.compile_head:
-            raise ValueError("cuda_graph and compile_head are alternatives: pick one (torch.compile with "
-                             "mode='reduce-overhead' would capture CUDA graphs itself)")
+            raise ValueError(
+                "cuda_graph and compile_head are alternatives: pick one (torch.compile with "
+                "mode='reduce-overhead' would capture CUDA graphs itself)"
+            )
         if self.dtype not in ("bfloat16", "float16", "float32"):
             raise ValueError(f"dtype must be bfloat16, float16 or float32, got {self.dtype!r}")
-
-    # --- resolved head size --------------------------------------------------------------------------
-    @property
-    def hidden_size(self) -> int:
-        return self.head_hidden_size or HEAD_PRESETS[self.head_size][0]
-
-    @property
-    def depth(self) -> int:
-        return self.head_depth or HEAD_PRESETS[self.head_size][1]
-
-    @property
-    def num_heads(self) -> int:
-        return self.head_num_heads or HEAD_PRESETS[self.head_size][2]
 
     # --- features ------------------------------------------------------------------------------------
     @property
@@ -158,22 +171,31 @@ class SimVLAConfig(PreTrainedConfig):
         """Called by the policy: fail early, naming what is missing and how to fix it."""
         visual = [k for k, ft in self.input_features.items() if ft.type is FeatureType.VISUAL]
         if not visual:
-            raise ValueError("SimVLA needs at least one camera (a VISUAL input feature); the dataset/env has none")
+            raise ValueError(
+                "SimVLA needs at least one camera (a VISUAL input feature); the dataset/env has none"
+            )
         for cam in self.cameras:
             if cam not in visual:
-                raise ValueError(f"camera_keys lists {cam!r}, which is not a camera input feature; available: "
-                                 f"{visual}. Fix --policy.camera_keys or map names with --rename_map")
+                raise ValueError(
+                    f"camera_keys lists {cam!r}, which is not a camera input feature; available: "
+                    f"{visual}. Fix --policy.camera_keys or map names with --rename_map"
+                )
         if self.state_key not in self.input_features:
             states = [k for k, ft in self.input_features.items() if ft.type is FeatureType.STATE]
             raise ValueError(
                 f"state feature {self.state_key!r} not found in input features (state features: {states}). "
                 "For datasets with several state/action keys (e.g. Galaxea) first run `simvla-merge-keys`, "
-                "or set --policy.state_key")
+                "or set --policy.state_key"
+            )
         if "action" not in self.output_features:
-            raise ValueError(f"SimVLA predicts the feature 'action'; output features are {list(self.output_features)}."
-                             " Merge per-key actions with `simvla-merge-keys`")
+            raise ValueError(
+                f"SimVLA predicts the feature 'action'; output features are {list(self.output_features)}."
+                " Merge per-key actions with `simvla-merge-keys`"
+            )
         if self.action_layout is not None and sum(d for _, d in self.action_layout) != self.action_dim:
-            raise ValueError(f"action_layout {self.action_layout} does not add up to the action dim {self.action_dim}")
+            raise ValueError(
+                f"action_layout {self.action_layout} does not add up to the action dim {self.action_dim}"
+            )
         for key in [self.state_key, "action"]:
             ft = {**self.input_features, **self.output_features}[key]
             if len(ft.shape) != 1:
@@ -202,14 +224,22 @@ class SimVLAConfig(PreTrainedConfig):
 
     def get_optimizer_preset(self) -> AdamWConfig:
         adamw = FusedAdamWConfig if self.optimizer_fused else AdamWConfig
-        return adamw(lr=self.optimizer_lr, betas=self.optimizer_betas, eps=self.optimizer_eps,
-                     weight_decay=self.optimizer_weight_decay, grad_clip_norm=self.optimizer_grad_clip_norm)
+        return adamw(
+            lr=self.optimizer_lr,
+            betas=self.optimizer_betas,
+            eps=self.optimizer_eps,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
 
     def get_scheduler_preset(self):
         if self.scheduler == "cosine":
             return CosineDecayWithWarmupSchedulerConfig(
-                num_warmup_steps=self.scheduler_warmup_steps, num_decay_steps=self.scheduler_decay_steps,
-                peak_lr=self.optimizer_lr, decay_lr=self.scheduler_decay_lr)
+                num_warmup_steps=self.scheduler_warmup_steps,
+                num_decay_steps=self.scheduler_decay_steps,
+                peak_lr=self.optimizer_lr,
+                decay_lr=self.scheduler_decay_lr,
+            )
         if self.scheduler_warmup_steps > 0:
             return ConstantWithWarmupSchedulerConfig(num_warmup_steps=self.scheduler_warmup_steps)
         return None

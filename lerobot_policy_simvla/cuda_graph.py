@@ -1,10 +1,11 @@
-"""Replay the denoising loop as one CUDA graph (`--policy.cuda_graph=true`).
+"""Replay the head's velocity as one CUDA graph per Euler step (`--policy.cuda_graph=true`).
 
-At batch 1 the Euler loop is thousands of small kernels (steps × depth × ~15); on a GPU their launch
-cost, not their arithmetic, sets the latency. Capturing the loop once per input shape and replaying it
-launches them all at once. The captured function is the plain path's, so the math is the same; the
-graph fixes memory addresses, so inputs are copied into static buffers before each replay, and a graph
-is re-captured when the input shapes or the weights' storage (e.g. after `.to(dtype)`) change.
+At batch 1 one velocity call is hundreds of small kernels (depth × ~15); on a GPU their launch cost, not
+their arithmetic, sets the latency. Capturing the call once per input shape and replaying it launches them
+all at once; the Euler loop around it stays LeRobot's `euler_integrate`. The captured function is the plain
+path's, so the math is the same; the graph fixes memory addresses, so inputs are copied into static
+buffers before each replay, and a graph is re-captured when the input shapes or the weights' storage
+(e.g. after `.to(dtype)`) change.
 """
 
 from collections.abc import Callable
@@ -13,9 +14,9 @@ import torch
 from torch import nn
 from torch.utils import _pytree as pytree
 
-from .action_head import Context
+from .action_head import ObservationContext
 
-pytree.register_dataclass(Context)  # so the per-chunk context flattens into its tensors
+pytree.register_dataclass(ObservationContext)  # so the per-chunk context flattens into its tensors
 WARMUP_ITERS = 2  # eager runs on a side stream before capture (cuBLAS handles, SDPA kernel choice)
 
 
@@ -29,10 +30,16 @@ class CUDAGraphed:
     def __call__(self, *args) -> torch.Tensor:
         leaves, spec = pytree.tree_flatten(args)
         autocast = torch.is_autocast_enabled("cuda")
-        key = (spec, tuple((x.shape, x.dtype) for x in leaves), autocast,
-               tuple(p.data_ptr() for p in self.weights.parameters()))
+        key = (
+            spec,
+            tuple((x.shape, x.dtype) for x in leaves),
+            autocast,
+            tuple(p.data_ptr() for p in self.weights.parameters()),
+        )
         if key not in self._graphs:
-            self._graphs = {key: self._capture(leaves, spec, autocast)}  # one live graph: its memory pool is freed
+            self._graphs = {
+                key: self._capture(leaves, spec, autocast)
+            }  # one live graph: its memory pool is freed
         static_in, static_out, graph = self._graphs[key]
         for dst, src in zip(static_in, leaves, strict=True):
             dst.copy_(src)
@@ -42,8 +49,10 @@ class CUDAGraphed:
     def _capture(self, leaves, spec, autocast: bool):
         static_in = [x.clone() for x in leaves]
         args = pytree.tree_unflatten(static_in, spec)
-        # Autocast's weight-cast cache must stay off inside a graph (its tensors would be freed after capture).
-        cast = torch.autocast("cuda", dtype=torch.get_autocast_dtype("cuda"), enabled=autocast, cache_enabled=False)
+        # Autocast's weight-cast cache must stay off inside a graph (its tensors are freed after capture).
+        cast = torch.autocast(
+            "cuda", dtype=torch.get_autocast_dtype("cuda"), enabled=autocast, cache_enabled=False
+        )
         side = torch.cuda.Stream()
         side.wait_stream(torch.cuda.current_stream())
         with torch.cuda.stream(side), cast:

@@ -2,19 +2,25 @@
 
     x_t = t·ε + (1 − t)·x,   target velocity u = ε − x,   so   x = x_t − t·u.
 
-Inference integrates dx/dt = v(x, t) from t = 1 to t = 0 with a few Euler steps.
+Training regresses v_θ(x_t, o_t, t) onto u; inference integrates dx/dt = v from t = 1 to t = 0 with a
+few Euler steps, through LeRobot's `euler_integrate` (the same loop, with its real-time-chunking hook).
 """
-
-from collections.abc import Callable
 
 import torch
 
 
-def sample_time(batch_size: int, *, alpha: float = 1.5, t_min: float = 0.001, device=None,
-                generator: torch.Generator | None = None) -> torch.Tensor:
-    """t ~ Beta(alpha, 1)·(1 − t_min) + t_min, biased towards the noise end (authors' code, §3 of our notes).
+def sample_time(
+    batch_size: int,
+    *,
+    alpha: float = 1.5,
+    t_min: float = 0.001,
+    device=None,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """t ~ Beta(alpha, 1)·(1 − t_min) + t_min, biased towards the noise end (the authors' sampler, from π0).
 
-    Beta(a, 1) has CDF u^a, so inverse-CDF sampling u^(1/a) is exact and accepts a generator.
+    Beta(a, 1) has CDF u^a, so inverse-CDF sampling u^(1/a) is exact and accepts a generator (LeRobot's
+    `sample_time_beta` draws through torch.distributions.Beta: same distribution, other samples).
     """
     u = torch.rand(batch_size, device=device, generator=generator)
     return u.pow(1.0 / alpha) * (1.0 - t_min) + t_min
@@ -31,20 +37,9 @@ def target_velocity(actions: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
     return noise - actions
 
 
-def euler_integrate(velocity: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], x: torch.Tensor,
-                    num_steps: int) -> torch.Tensor:
-    """Integrate from t = 1 (noise x) to t = 0 with `num_steps` Euler steps of dt = −1/num_steps."""
-    if num_steps < 1:
-        raise ValueError(f"num_steps must be >= 1, got {num_steps}")
-    dt = -1.0 / num_steps
-    for i in range(num_steps):
-        t = torch.full((x.shape[0],), 1.0 + i * dt, device=x.device, dtype=torch.float32)
-        x = x + dt * velocity(x, t)
-    return x
-
-
-def masked_mse(pred: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor | None,
-               reduction: str = "mean") -> torch.Tensor:
+def masked_mse(
+    pred: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor | None, reduction: str = "mean"
+) -> torch.Tensor:
     """MSE over valid chunk steps. pred/target (B, H, D); is_pad (B, H) marks steps past the episode end.
 
     reduction="mean" averages over every valid element; "none" returns one loss per sample (B,).

@@ -30,13 +30,13 @@ class VLMBackbone(nn.Module):
 
     def encode(self, images, image_mask, input_ids, text_mask):
         b, v = images.shape[:2]
-        views = self.encode_views(images.flatten(0, 1))
-        views = views.reshape(b, v * views.shape[1], views.shape[2])
+        views = self.encode_views(images.flatten(0, 1))  # (B·V, T, D): T tokens per view
+        views = views.reshape(b, v * views.shape[1], views.shape[2])  # (B, V·T, D)
         tokens_per_view = views.shape[1] // v
         mask = None
         if text_mask is not None:
             mask = torch.cat([image_mask.repeat_interleave(tokens_per_view, dim=1), text_mask.bool()], dim=1)
-        embeds = torch.cat([views, self.embed_text(input_ids).to(views.dtype)], dim=1)
+        embeds = torch.cat([views, self.embed_text(input_ids).to(views.dtype)], dim=1)  # (B, V·T + L, D)
         return self.fuse(embeds, mask), mask
 
     def enable_gradient_checkpointing(self) -> None:
@@ -46,16 +46,20 @@ class VLMBackbone(nn.Module):
                 m.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
 
     def check_image_size(self, size: int) -> None:
-        if size % self.patch_multiple:
-            raise ValueError(f"image_size {size} is not a multiple of {self.patch_multiple} (patch size × pixel "
-                             f"shuffle of this backbone): use e.g. {size // self.patch_multiple * self.patch_multiple or self.patch_multiple}")
+        m = self.patch_multiple
+        if size % m:
+            raise ValueError(
+                f"image_size {size} is not a multiple of {m} (patch size × pixel "
+                f"shuffle of this backbone): use e.g. {max(size // m * m, m)}"
+            )
         if self.max_image_size is not None and size > self.max_image_size:
             raise ValueError(f"image_size {size} exceeds the backbone's maximum {self.max_image_size}")
 
 
 class SmolVLMBackbone(VLMBackbone):
     """Idefics3 / SmolVLM: SigLIP per view → pixel-shuffle connector → [views | text] through the LM.
-    Z_t is the LM's last hidden state (after its final norm) over all tokens (ref §1); the LM stays causal."""
+    Z_t is the LM's last hidden state (after its final norm) over all tokens, as in the authors' code; the LM
+    stays causal, so with right-padded text the pads change only their own positions."""
 
     def __init__(self, model: nn.Module):
         super().__init__()
@@ -74,7 +78,9 @@ class SmolVLMBackbone(VLMBackbone):
         return self.model.text_model.get_input_embeddings()(input_ids)
 
     def fuse(self, embeds, mask):
-        return self.model.text_model(inputs_embeds=embeds, attention_mask=mask, use_cache=False).last_hidden_state
+        return self.model.text_model(
+            inputs_embeds=embeds, attention_mask=mask, use_cache=False
+        ).last_hidden_state
 
 
 class Florence2Backbone(VLMBackbone):
@@ -105,8 +111,10 @@ def load_backbone(source: str | Path, load_weights: bool) -> tuple[VLMBackbone, 
     """Build the backbone from a hub id or a directory: pretrained weights, or random init from its config."""
     hf_config = AutoConfig.from_pretrained(source)
     if hf_config.model_type not in BACKBONES:
-        raise ValueError(f"VLM {source!r} has model_type {hf_config.model_type!r}; supported: {sorted(BACKBONES)}. "
-                         "Add a VLMBackbone subclass in lerobot_policy_simvla/vlm.py to use another VLM")
+        raise ValueError(
+            f"VLM {source!r} has model_type {hf_config.model_type!r}; supported: {sorted(BACKBONES)}. "
+            "Add a VLMBackbone subclass in lerobot_policy_simvla/vlm.py to use another VLM"
+        )
     model = AutoModel.from_pretrained(source) if load_weights else AutoModel.from_config(hf_config)
     return BACKBONES[hf_config.model_type](model), hf_config
 
@@ -114,5 +122,7 @@ def load_backbone(source: str | Path, load_weights: bool) -> tuple[VLMBackbone, 
 def load_tokenizer(source: str | Path):
     tokenizer = AutoTokenizer.from_pretrained(source)
     if tokenizer.pad_token_id is None:
-        raise ValueError(f"tokenizer of {source!r} has no pad token; SimVLA pads instructions to a fixed length")
+        raise ValueError(
+            f"tokenizer of {source!r} has no pad token; SimVLA pads instructions to a fixed length"
+        )
     return tokenizer

@@ -9,6 +9,6 @@ OUT_DIR=${1:-gpu_check}
 mkdir -p "$OUT_DIR"
 "$PYTHON" -c 'import torch, sys; sys.exit(0 if torch.cuda.is_available() else "no CUDA device visible")'
 "$PYTHON" -m pytest -q -rs tests/test_fast_paths.py -k cuda_graph 2>&1 | tee "$OUT_DIR/tests.log"
-"$PYTHON" -m lerobot_policy_simvla.bench --device cuda --json "$OUT_DIR/bench.json" 2>&1 | tee "$OUT_DIR/bench.log"
-"$PYTHON" -m lerobot_policy_simvla.bench --device cuda --memory-options --json "$OUT_DIR/memory.json" 2>&1 \
+"$PYTHON" benchmarks/bench.py --device cuda --json "$OUT_DIR/bench.json" 2>&1 | tee "$OUT_DIR/bench.log"
+"$PYTHON" benchmarks/bench.py --device cuda --memory-options --json "$OUT_DIR/memory.json" 2>&1 \
     | tee "$OUT_DIR/memory.log"

@@ -12,31 +12,41 @@ import torch
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("WANDB_MODE", "disabled")
 BIN = Path(sys.executable).parent
+sys.path.insert(
+    0, str(Path(__file__).parents[1] / "benchmarks")
+)  # `import bench`: the benchmark is not in the package
 
 
 @pytest.fixture(scope="session")
 def tiny_smolvlm(tmp_path_factory) -> Path:
-    from lerobot_policy_simvla.offline_vlm import build_tiny_smolvlm
+    from lerobot_policy_simvla.tools.offline_vlm import build_tiny_smolvlm
 
     return build_tiny_smolvlm(tmp_path_factory.mktemp("tiny_smolvlm"))
 
 
 @pytest.fixture(scope="session")
 def tiny_florence2(tmp_path_factory) -> Path:
-    from lerobot_policy_simvla.offline_vlm import build_tiny_florence2
+    from lerobot_policy_simvla.tools.offline_vlm import build_tiny_florence2
 
     return build_tiny_florence2(tmp_path_factory.mktemp("tiny_florence2"))
 
 
-def write_dataset(root: Path, repo_id: str = "local/tiny", episodes: int = 2, length: int = 20, size: int = 32,
-                  seed: int = 0) -> Path:
+def write_dataset(
+    root: Path,
+    repo_id: str = "local/tiny",
+    episodes: int = 2,
+    length: int = 20,
+    size: int = 32,
+    seed: int = 0,
+) -> Path:
     """LIBERO-shaped dataset (2 cameras, 8-d state, 7-d action) whose actions depend on the state,
     so a policy can learn it."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     img = {"dtype": "image", "shape": (size, size, 3), "names": ["height", "width", "channel"]}
     features = {
-        "observation.images.image": img, "observation.images.image2": dict(img),
+        "observation.images.image": img,
+        "observation.images.image2": dict(img),
         "observation.state": {"dtype": "float32", "shape": (8,), "names": [f"s{i}" for i in range(8)]},
         "action": {"dtype": "float32", "shape": (7,), "names": [f"a{i}" for i in range(7)]},
     }
@@ -46,13 +56,15 @@ def write_dataset(root: Path, repo_id: str = "local/tiny", episodes: int = 2, le
         task = ["pick up the black bowl", "put the bowl on the plate"][ep % 2]
         for t in range(length):
             state = rng.normal(size=8).astype(np.float32)
-            ds.add_frame({
-                "observation.images.image": rng.integers(0, 255, (size, size, 3), dtype=np.uint8),
-                "observation.images.image2": rng.integers(0, 255, (size, size, 3), dtype=np.uint8),
-                "observation.state": state,
-                "action": np.tanh(state[:7] + 0.1 * t).astype(np.float32),
-                "task": task,
-            })
+            ds.add_frame(
+                {
+                    "observation.images.image": rng.integers(0, 255, (size, size, 3), dtype=np.uint8),
+                    "observation.images.image2": rng.integers(0, 255, (size, size, 3), dtype=np.uint8),
+                    "observation.state": state,
+                    "action": np.tanh(state[:7] + 0.1 * t).astype(np.float32),
+                    "task": task,
+                }
+            )
         ds.save_episode()
     ds.finalize()
     return root
@@ -65,17 +77,34 @@ def tiny_dataset(tmp_path_factory) -> Path:
 
 def tiny_policy_flags(vlm_dir: Path) -> list[str]:
     """A SimVLA small enough to train in seconds on CPU, same code paths as the paper model."""
-    return [f"--policy.vlm_model_name={vlm_dir}", "--policy.load_vlm_weights=false", "--policy.image_size=64",
-            "--policy.head_hidden_size=32", "--policy.head_depth=2", "--policy.head_num_heads=4",
-            "--policy.device=cpu", "--policy.dtype=float32", "--policy.push_to_hub=false"]
+    return [
+        f"--policy.vlm_model_name={vlm_dir}",
+        "--policy.load_vlm_weights=false",
+        "--policy.image_size=64",
+        "--policy.head_hidden_size=32",
+        "--policy.head_depth=2",
+        "--policy.head_num_heads=4",
+        "--policy.device=cpu",
+        "--policy.dtype=float32",
+        "--policy.push_to_hub=false",
+    ]
 
 
-def run_cli(name: str, *args: str, timeout: int = 900, check: bool = True, env=None) -> subprocess.CompletedProcess:
+def run_cli(
+    name: str, *args: str, timeout: int = 900, check: bool = True, env=None
+) -> subprocess.CompletedProcess:
     """Run a real lerobot console script (lerobot-train, lerobot-eval) from this venv."""
-    proc = subprocess.run([str(BIN / name), *args], capture_output=True, text=True, timeout=timeout,
-                          env={**os.environ, **(env or {})})
+    proc = subprocess.run(
+        [str(BIN / name), *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**os.environ, **(env or {})},
+    )
     if check and proc.returncode != 0:
-        raise AssertionError(f"{name} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}")
+        raise AssertionError(
+            f"{name} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
+        )
     return proc
 
 
@@ -84,12 +113,21 @@ def make_config(vlm_dir: Path, **overrides):
 
     from lerobot_policy_simvla import SimVLAConfig
 
-    kwargs = dict(device="cpu", vlm_model_name=str(vlm_dir), load_vlm_weights=False, image_size=64,
-                  head_hidden_size=32, head_depth=2, head_num_heads=4,
-                  input_features={"observation.images.image": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
-                                  "observation.images.image2": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
-                                  "observation.state": PolicyFeature(FeatureType.STATE, (8,))},
-                  output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))})
+    kwargs = dict(
+        device="cpu",
+        vlm_model_name=str(vlm_dir),
+        load_vlm_weights=False,
+        image_size=64,
+        head_hidden_size=32,
+        head_depth=2,
+        head_num_heads=4,
+        input_features={
+            "observation.images.image": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
+            "observation.images.image2": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
+            "observation.state": PolicyFeature(FeatureType.STATE, (8,)),
+        },
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
+    )
     kwargs.update(overrides)
     return SimVLAConfig(**kwargs)
 
@@ -110,7 +148,16 @@ def make_batch(batch_size: int = 2, chunk: int = 10, seed: int = 0, size: int = 
 def trained_checkpoint(tiny_dataset, tiny_smolvlm, tmp_path_factory) -> Path:
     """A `pretrained_model/` written by the real lerobot-train (2 steps)."""
     out = tmp_path_factory.mktemp("trained") / "run"
-    run_cli("lerobot-train", "--policy.type=simvla", "--dataset.repo_id=local/tiny", f"--dataset.root={tiny_dataset}",
-            *tiny_policy_flags(tiny_smolvlm), "--steps=2", "--batch_size=2", "--num_workers=0",
-            "--wandb.enable=false", f"--output_dir={out}")
+    run_cli(
+        "lerobot-train",
+        "--policy.type=simvla",
+        "--dataset.repo_id=local/tiny",
+        f"--dataset.root={tiny_dataset}",
+        *tiny_policy_flags(tiny_smolvlm),
+        "--steps=2",
+        "--batch_size=2",
+        "--num_workers=0",
+        "--wandb.enable=false",
+        f"--output_dir={out}",
+    )
     return out / "checkpoints" / "last" / "pretrained_model"

@@ -96,15 +96,25 @@ def dump(out: Path, captured: dict) -> None:
     world = torch.distributed.get_world_size() if torch.distributed.is_initialized() else 1
     policy = captured["policy"]
     out.mkdir(parents=True, exist_ok=True)
-    save_file({k: v.detach().cpu().clone().contiguous() for k, v in policy.state_dict().items()},
-              str(out / f"rank{rank}.safetensors"))
-    (out / f"rank{rank}.json").write_text(json.dumps({
-        "rank": rank, "world_size": world, "indices": captured["indices"],
-        "train_steps": int(policy.train_steps) if hasattr(policy, "train_steps") else None,
-        "ddp_sync_disabled": captured.get("ddp_sync_disabled", False),
-        "backend": captured.get("backend"),
-        "distributed_type": captured.get("distributed_type"),
-    }))
+    save_file(
+        {k: v.detach().cpu().clone().contiguous() for k, v in policy.state_dict().items()},
+        str(out / f"rank{rank}.safetensors"),
+    )
+    (out / f"rank{rank}.json").write_text(
+        json.dumps(
+            {
+                "rank": rank,
+                "world_size": world,
+                "indices": captured["indices"],
+                "training_forward_passes": int(policy.training_forward_passes)
+                if hasattr(policy, "training_forward_passes")
+                else None,
+                "ddp_sync_disabled": captured.get("ddp_sync_disabled", False),
+                "backend": captured.get("backend"),
+                "distributed_type": captured.get("distributed_type"),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -15,8 +15,17 @@ def test_concat_head_parameter_counts_match_the_paper_heads(size, expected):
 
 def tiny_head(conditioning="concat", **kw):
     torch.manual_seed(0)
-    return ActionHead(action_dim=7, state_dim=8, context_dim=24, chunk_size=10, hidden_size=32, depth=2,
-                      num_heads=4, conditioning=conditioning, **kw).eval()
+    return ActionHead(
+        action_dim=7,
+        state_dim=8,
+        context_dim=24,
+        chunk_size=10,
+        hidden_size=32,
+        depth=2,
+        num_heads=4,
+        conditioning=conditioning,
+        **kw,
+    ).eval()
 
 
 def inputs(b=2, length=12):
@@ -24,7 +33,13 @@ def inputs(b=2, length=12):
     z = torch.randn(b, length, 24, generator=g)
     mask = torch.ones(b, length, dtype=torch.bool)
     mask[1, 8:] = False  # sample 1 has 4 padded context tokens
-    return z, mask, torch.randn(b, 8, generator=g), torch.randn(b, 10, 7, generator=g), torch.rand(b, generator=g)
+    return (
+        z,
+        mask,
+        torch.randn(b, 8, generator=g),
+        torch.randn(b, 10, 7, generator=g),
+        torch.rand(b, generator=g),
+    )
 
 
 @pytest.mark.parametrize("conditioning", ["concat", "cross_attention", "adaln"])
@@ -63,14 +78,24 @@ def test_adaln_zero_init_is_applied():
 
 
 def test_sequence_longer_than_position_table_is_refused():
-    head = ActionHead(action_dim=7, state_dim=8, context_dim=24, chunk_size=10, hidden_size=32, depth=1,
-                      num_heads=4, max_len=16)
+    head = ActionHead(
+        action_dim=7,
+        state_dim=8,
+        context_dim=24,
+        chunk_size=10,
+        hidden_size=32,
+        depth=1,
+        num_heads=4,
+        max_len=16,
+    )
     with pytest.raises(ValueError, match="max_len"):
         head.encode_context(torch.randn(1, 12, 24), None, torch.randn(1, 8))
 
 
-def test_invalid_head_shapes_are_refused():
+def test_invalid_head_shapes_are_refused_by_the_config():
+    from lerobot_policy_simvla import SimVLAConfig
+
     with pytest.raises(ValueError, match="divisible"):
-        ActionHead(**DIMS, hidden_size=30, depth=1, num_heads=4)
+        SimVLAConfig(head_hidden_size=30, head_num_heads=4)
     with pytest.raises(ValueError, match="conditioning"):
-        ActionHead(**DIMS, hidden_size=32, depth=1, num_heads=4, conditioning="film")
+        SimVLAConfig(conditioning="film")

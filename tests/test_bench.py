@@ -1,11 +1,12 @@
-"""The benchmark's analytic FLOP model agrees with torch's FLOP counter (math SDPA) on a tiny SimVLA; its tables."""
+"""The benchmark's analytic FLOP model agrees with torch's FLOP counter (math SDPA) on a tiny SimVLA;
+its tables."""
 
 import pytest
 import torch
+from bench import counted_flops, memory_table, simvla_flops
 from conftest import make_batch, make_config
 
 from lerobot_policy_simvla import SimVLAPolicy
-from lerobot_policy_simvla.bench import counted_flops, memory_table, simvla_flops
 
 
 @pytest.mark.parametrize("context_attends_actions", [True, False])
@@ -39,11 +40,21 @@ def test_counted_flops_sees_attention():
 
 
 def test_memory_table_ratios_are_against_the_first_row_that_fit():
-    train = {("SimVLA-L", "fp32", ()): {"status": "OOM", "mem_cap_gb": 19.0},
-             ("SimVLA-L", "fp32", ("checkpointing",)): {"status": "ok", "step_median_s": 60.0,
-                                                         "optimizer_median_s": 3.0, "peak_gb": 16.0},
-             ("SimVLA-L", "fp32", ("checkpointing", "fused AdamW")): {"status": "ok", "step_median_s": 45.0,
-                                                                       "optimizer_median_s": 1.0, "peak_gb": 12.0}}
+    train = {
+        ("SimVLA-L", "fp32", ()): {"status": "OOM", "mem_cap_gb": 19.0},
+        ("SimVLA-L", "fp32", ("checkpointing",)): {
+            "status": "ok",
+            "step_median_s": 60.0,
+            "optimizer_median_s": 3.0,
+            "peak_gb": 16.0,
+        },
+        ("SimVLA-L", "fp32", ("checkpointing", "fused AdamW")): {
+            "status": "ok",
+            "step_median_s": 45.0,
+            "optimizer_median_s": 1.0,
+            "peak_gb": 12.0,
+        },
+    }
     rows = memory_table(train).splitlines()[2:]
     assert rows[0].split(" | ")[2:5] == ["none", "OOM", "—"] and "> 19.0" in rows[0]
     assert "checkpointing (ref)" in rows[1] and rows[1].endswith("| 1.00× | 1.00× |")

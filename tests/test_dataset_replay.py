@@ -16,10 +16,10 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import torch
+from galaxea import GALAXEA_ACTION_KEYS, GALAXEA_STATE_KEYS, write_synthetic_galaxea
 
+from lerobot_policy_simvla.dataset_tools.merge_keys import merge_dataset
 from lerobot_policy_simvla.envs.dataset_replay import DatasetReplayEnvConfig
-from lerobot_policy_simvla.galaxea import GALAXEA_ACTION_KEYS, GALAXEA_STATE_KEYS, write_synthetic_galaxea
-from lerobot_policy_simvla.keys import merge_dataset
 
 PLUGINS = Path(__file__).parent / "plugins"
 BIN = Path(sys.executable).parent
@@ -37,7 +37,9 @@ def write_libero_like(root: Path, lengths=(6, 7, 5), camera_keys=LIBERO_CAMERAS)
     features = {key: dict(img) for key in camera_keys}
     features["observation.state"] = {"dtype": "float32", "shape": (8,), "names": None}
     features["action"] = {"dtype": "float32", "shape": (7,), "names": None}
-    ds = LeRobotDataset.create(repo_id="test/libero_like", fps=10, features=features, root=root, use_videos=False)
+    ds = LeRobotDataset.create(
+        repo_id="test/libero_like", fps=10, features=features, root=root, use_videos=False
+    )
     rng = np.random.default_rng(1)
     for ep, length in enumerate(lengths):
         for _ in range(length):
@@ -77,7 +79,9 @@ def recorded_actions(root: Path, keys: list[str]) -> dict[str, dict[int, np.ndar
         table = pq.read_table(path)
         episodes = table.column("episode_index").to_numpy()
         for key in keys:
-            values = np.stack([np.atleast_1d(np.asarray(v, np.float64)) for v in table.column(key).to_pylist()])
+            values = np.stack(
+                [np.atleast_1d(np.asarray(v, np.float64)) for v in table.column(key).to_pylist()]
+            )
             for ep in np.unique(episodes):
                 out[key][int(ep)] = values[episodes == ep]
     return out
@@ -148,11 +152,17 @@ def save_echo_policy(dataset_root: Path, out: Path) -> Path:
     from lerobot.configs import FeatureType
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
     from lerobot.utils.feature_utils import dataset_to_policy_features
-    from lerobot_policy_replay_echo import ReplayEchoConfig, ReplayEchoPolicy, make_replay_echo_pre_post_processors
+    from lerobot_policy_replay_echo import (
+        ReplayEchoConfig,
+        ReplayEchoPolicy,
+        make_replay_echo_pre_post_processors,
+    )
 
     features = dataset_to_policy_features(LeRobotDatasetMetadata("test/x", root=dataset_root).features)
     cfg = ReplayEchoConfig(
-        dataset_root=str(dataset_root), device="cpu", push_to_hub=False,
+        dataset_root=str(dataset_root),
+        device="cpu",
+        push_to_hub=False,
         input_features={k: f for k, f in features.items() if f.type is not FeatureType.ACTION},
         output_features={"action": features["action"]},
     )
@@ -168,13 +178,21 @@ def lerobot_eval(policy: Path, root: Path, out: Path, *extra: str) -> tuple[dict
     pythonpath = os.pathsep.join([str(PLUGINS), os.environ.get("PYTHONPATH", "")])
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONPATH": pythonpath}
     args = [
-        str(BIN / "lerobot-eval"), f"--policy.path={policy}", "--policy.device=cpu",
-        "--env.type=dataset_replay", "--env.discover_packages_path=lerobot_policy_simvla.envs",
-        f"--env.root={root}", f"--env.episodes={HELD_OUT}", f"--output_dir={out}", *extra,
+        str(BIN / "lerobot-eval"),
+        f"--policy.path={policy}",
+        "--policy.device=cpu",
+        "--env.type=dataset_replay",
+        "--env.discover_packages_path=lerobot_policy_simvla.envs",
+        f"--env.root={root}",
+        f"--env.episodes={HELD_OUT}",
+        f"--output_dir={out}",
+        *extra,
     ]
     proc = subprocess.run(args, capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode == 0, f"{proc.stdout[-2000:]}\n{proc.stderr[-5000:]}"
-    return json.loads((out / "eval_info.json").read_text()), json.loads((out / "replay_metrics.json").read_text())
+    return json.loads((out / "eval_info.json").read_text()), json.loads(
+        (out / "replay_metrics.json").read_text()
+    )
 
 
 @pytest.mark.parametrize("name", ["libero", "galaxea"])
@@ -185,7 +203,9 @@ def test_lerobot_eval_scores_recorded_and_zero_actions(datasets, name, tmp_path)
     # Independent reference: the per-key recorded actions (for Galaxea, from the unmerged source).
     source = recorded_actions(datasets["galaxea_raw"] if name == "galaxea" else root, keys)
 
-    info, metrics = lerobot_eval(policy, root, tmp_path / "recorded", "--eval.n_episodes=1", "--eval.batch_size=1")
+    info, metrics = lerobot_eval(
+        policy, root, tmp_path / "recorded", "--eval.n_episodes=1", "--eval.batch_size=1"
+    )
     assert [t["task_id"] for t in info["per_task"]] == HELD_OUT
     assert info["overall"]["n_episodes"] == len(HELD_OUT)
     assert info["overall"]["avg_sum_reward"] == 0.0
@@ -196,8 +216,9 @@ def test_lerobot_eval_scores_recorded_and_zero_actions(datasets, name, tmp_path)
     assert [r["n_steps"] for r in metrics["per_rollout"]] == [len(source[keys[0]][ep]) for ep in HELD_OUT]
 
     # Zeros, with 2 rollouts per episode (two sub-envs) to exercise batching.
-    info, metrics = lerobot_eval(policy, root, tmp_path / "zeros", "--policy.mode=zeros",
-                                 "--eval.n_episodes=2", "--eval.batch_size=2")
+    info, metrics = lerobot_eval(
+        policy, root, tmp_path / "zeros", "--policy.mode=zeros", "--eval.n_episodes=2", "--eval.batch_size=2"
+    )
     assert len(metrics["per_rollout"]) == 2 * len(HELD_OUT)
     for task in info["per_task"]:
         ep = task["task_id"]

@@ -23,18 +23,42 @@ def _drop(batch, key):
 
 
 BATCH_CASES = {
-    "missing camera": (lambda b: _drop(b, "observation.images.image2"), KeyError, "observation.images.image2.*missing"),
-    "unknown camera": (lambda b: b | {"observation.images.top": b["observation.images.image"]}, KeyError,
-                       "unknown camera.*observation.images.top.*rename_map"),
-    "image rank": (lambda b: b | {"observation.images.image": b["observation.images.image"][0]}, ValueError, "B, 3, H, W"),
-    "image channels": (lambda b: b | {"observation.images.image": b["observation.images.image"][:, :1]}, ValueError,
-                       "B, 3, H, W"),
-    "image dtype": (lambda b: b | {"observation.images.image": (b["observation.images.image"] * 255).to(torch.uint8)},
-                    ValueError, "float"),
-    "nan image": (lambda b: b | {"observation.images.image": b["observation.images.image"] * float("nan")},
-                  ValueError, "NaN or inf"),
+    "missing camera": (
+        lambda b: _drop(b, "observation.images.image2"),
+        KeyError,
+        "observation.images.image2.*missing",
+    ),
+    "unknown camera": (
+        lambda b: b | {"observation.images.top": b["observation.images.image"]},
+        KeyError,
+        "unknown camera.*observation.images.top.*rename_map",
+    ),
+    "image rank": (
+        lambda b: b | {"observation.images.image": b["observation.images.image"][0]},
+        ValueError,
+        "B, 3, H, W",
+    ),
+    "image channels": (
+        lambda b: b | {"observation.images.image": b["observation.images.image"][:, :1]},
+        ValueError,
+        "B, 3, H, W",
+    ),
+    "image dtype": (
+        lambda b: b | {"observation.images.image": (b["observation.images.image"] * 255).to(torch.uint8)},
+        ValueError,
+        "float",
+    ),
+    "nan image": (
+        lambda b: b | {"observation.images.image": b["observation.images.image"] * float("nan")},
+        ValueError,
+        "NaN or inf",
+    ),
     "inf state": (lambda b: b | {"observation.state": b["observation.state"] / 0}, ValueError, "NaN or inf"),
-    "state dim": (lambda b: b | {"observation.state": b["observation.state"][:, :6]}, ValueError, r"expected \(B, 8\)"),
+    "state dim": (
+        lambda b: b | {"observation.state": b["observation.state"][:, :6]},
+        ValueError,
+        r"expected \(B, 8\)",
+    ),
     "empty instruction": (lambda b: b | {"task": ["", "  "]}, ValueError, "empty instruction.*default_task"),
     "no instruction": (lambda b: _drop(b, "task"), KeyError, "task"),
 }
@@ -44,10 +68,10 @@ BATCH_CASES = {
 def test_bad_observation(policy, case):
     corrupt, error, message = BATCH_CASES[case]
     calls = []
-    policy.vlm.encode = lambda *a, **k: calls.append(1)  # would record any compute before the check
+    policy.model.vlm.encode = lambda *a, **k: calls.append(1)  # would record any compute before the check
     with pytest.raises(error, match=message):
         policy.predict_action_chunk(corrupt(make_batch()))
-    del policy.vlm.encode
+    del policy.model.vlm.encode
     assert calls == []
 
 
@@ -60,9 +84,13 @@ def test_action_dimension_mismatch_in_training(policy):
 
 
 def test_rename_map_maps_an_env_camera_onto_the_policy_camera(policy):
-    pre, _ = make_simvla_pre_post_processors(policy.config, {
-        "observation.state": {"mean": torch.zeros(8), "std": torch.ones(8)},
-        "action": {"mean": torch.zeros(7), "std": torch.ones(7)}})
+    pre, _ = make_simvla_pre_post_processors(
+        policy.config,
+        {
+            "observation.state": {"mean": torch.zeros(8), "std": torch.ones(8)},
+            "action": {"mean": torch.zeros(7), "std": torch.ones(7)},
+        },
+    )
     pre.steps[0].rename_map = {"observation.images.top": "observation.images.image2"}
     batch = make_batch()
     batch["observation.images.top"] = batch.pop("observation.images.image2")
@@ -73,30 +101,39 @@ def test_truncation_is_logged_once(policy, caplog):
     long_task = "pick up the black bowl " * 10
     with caplog.at_level(logging.WARNING):
         for _ in range(3):
-            policy._tokenize([long_task, long_task], 2, "cpu")
+            policy.prepare_inputs(make_batch() | {"task": [long_task, long_task]})
     assert sum("truncated" in r.message for r in caplog.records) == 1
 
 
-STATS = {"observation.state": {"mean": torch.zeros(8), "std": torch.ones(8)},
-         "action": {"mean": torch.zeros(7), "std": torch.ones(7)}}
+STATS = {
+    "observation.state": {"mean": torch.zeros(8), "std": torch.ones(8)},
+    "action": {"mean": torch.zeros(7), "std": torch.ones(7)},
+}
 
 
-@pytest.mark.parametrize("stats,message", [
-    (None, "stats.*missing"),
-    ({"action": STATS["action"]}, "observation.state.*missing"),
-    ({**STATS, "action": {"mean": torch.zeros(7)}}, "action.*missing"),
-    ({**STATS, "observation.state": {"mean": torch.zeros(8), "std": torch.zeros(8)}}, "zero spread in dims"),
-    ({**STATS, "action": {"mean": torch.zeros(7), "std": -torch.ones(7)}}, "negative std"),
-    ({**STATS, "action": {"mean": torch.full((7,), float("nan")), "std": torch.ones(7)}}, "NaN or inf"),
-    ({**STATS, "action": {"mean": torch.zeros(6), "std": torch.ones(6)}}, "shape"),
-])
+@pytest.mark.parametrize(
+    "stats,message",
+    [
+        (None, "stats.*missing"),
+        ({"action": STATS["action"]}, "observation.state.*missing"),
+        ({**STATS, "action": {"mean": torch.zeros(7)}}, "action.*missing"),
+        (
+            {**STATS, "observation.state": {"mean": torch.zeros(8), "std": torch.zeros(8)}},
+            "zero spread in dims",
+        ),
+        ({**STATS, "action": {"mean": torch.zeros(7), "std": -torch.ones(7)}}, "negative std"),
+        ({**STATS, "action": {"mean": torch.full((7,), float("nan")), "std": torch.ones(7)}}, "NaN or inf"),
+        ({**STATS, "action": {"mean": torch.zeros(6), "std": torch.ones(6)}}, "shape"),
+    ],
+)
 def test_bad_normalization_stats(tiny_smolvlm, stats, message):
     with pytest.raises(ValueError, match=message):
         make_simvla_pre_post_processors(make_config(tiny_smolvlm), stats)
 
 
 def test_constant_action_dims_are_allowed_with_a_warning(tiny_smolvlm, caplog):
-    """A scripted expert that never rotates has std 0 there; the unnormalised output is exactly the constant."""
+    """A scripted expert that never rotates has std 0 there; the unnormalised output is exactly the
+    constant."""
     stats = {**STATS, "action": {"mean": torch.ones(7), "std": torch.tensor([1.0, 1, 1, 0, 0, 0, 1])}}
     with caplog.at_level(logging.WARNING):
         _, post = make_simvla_pre_post_processors(make_config(tiny_smolvlm), stats)
@@ -107,33 +144,46 @@ def test_constant_action_dims_are_allowed_with_a_warning(tiny_smolvlm, caplog):
 def test_quantile_normalization_needs_quantiles(tiny_smolvlm):
     from lerobot.configs import NormalizationMode
 
-    mapping = {"VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.QUANTILES,
-               "ACTION": NormalizationMode.QUANTILES}
+    mapping = {
+        "VISUAL": NormalizationMode.IDENTITY,
+        "STATE": NormalizationMode.QUANTILES,
+        "ACTION": NormalizationMode.QUANTILES,
+    }
     config = make_config(tiny_smolvlm, normalization_mapping=mapping)
     with pytest.raises(ValueError, match="q01"):
         make_simvla_pre_post_processors(config, STATS)
-    quantiles = {k: {"q01": -torch.ones(v["mean"].shape), "q99": torch.ones(v["mean"].shape)} for k, v in STATS.items()}
+    quantiles = {
+        k: {"q01": -torch.ones(v["mean"].shape), "q99": torch.ones(v["mean"].shape)} for k, v in STATS.items()
+    }
     make_simvla_pre_post_processors(config, quantiles)
 
 
 def test_identity_normalization_needs_no_stats_on_purpose(tiny_smolvlm):
     from lerobot.configs import NormalizationMode
 
-    config = make_config(tiny_smolvlm, normalization_mapping={"VISUAL": NormalizationMode.IDENTITY,
-                                                              "STATE": NormalizationMode.IDENTITY,
-                                                              "ACTION": NormalizationMode.IDENTITY})
+    config = make_config(
+        tiny_smolvlm,
+        normalization_mapping={
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.IDENTITY,
+            "ACTION": NormalizationMode.IDENTITY,
+        },
+    )
     make_simvla_pre_post_processors(config, None)  # the paper's "normalization off" ablation
 
 
-@pytest.mark.parametrize("overrides,message", [
-    ({"n_action_steps": 11}, "n_action_steps"),
-    ({"num_inference_steps": 0}, "num_inference_steps"),
-    ({"head_hidden_size": 30}, "divisible"),
-    ({"conditioning": "film"}, "conditioning"),
-    ({"head_size": "medium"}, "head_size"),
-    ({"scheduler": "linear"}, "scheduler"),
-    ({"context_attends_actions": False, "conditioning": "adaln"}, "context_attends_actions"),
-])
+@pytest.mark.parametrize(
+    "overrides,message",
+    [
+        ({"n_action_steps": 11}, "n_action_steps"),
+        ({"num_inference_steps": 0}, "num_inference_steps"),
+        ({"head_hidden_size": 30}, "divisible"),
+        ({"conditioning": "film"}, "conditioning"),
+        ({"head_size": "medium"}, "head_size"),
+        ({"scheduler": "linear"}, "scheduler"),
+        ({"context_attends_actions": False, "conditioning": "adaln"}, "context_attends_actions"),
+    ],
+)
 def test_bad_config(tiny_smolvlm, overrides, message):
     with pytest.raises(ValueError, match=message):
         make_config(tiny_smolvlm, **overrides)
@@ -164,6 +214,7 @@ def _edit_weights(fn):
     def edit(path):
         sd = load_file(path / "model.safetensors")
         save_file(fn(sd), str(path / "model.safetensors"))
+
     return edit
 
 
@@ -179,10 +230,15 @@ def _retype(path):
 
 CHECKPOINT_CASES = {
     "unknown type": (_retype, "type 'act'"),
-    "missing key": (_edit_weights(lambda sd: {k: v for k, v in sd.items() if k != "head.norm.bias"}),
-                    "missing keys.*head.norm.bias"),
-    "unexpected key": (_edit_weights(lambda sd: sd | {"head.extra": torch.zeros(2)}), "unexpected keys.*head.extra"),
-    "wrong shape": (_edit_weights(lambda sd: sd | {"head.norm.bias": torch.zeros(5)}), "shapes"),
+    "missing key": (
+        _edit_weights(lambda sd: {k: v for k, v in sd.items() if k != "model.head.norm.bias"}),
+        "missing weights.*model.head.norm.bias",
+    ),
+    "unexpected key": (
+        _edit_weights(lambda sd: sd | {"model.head.extra": torch.zeros(2)}),
+        "unexpected weights.*model.head.extra",
+    ),
+    "wrong shape": (_edit_weights(lambda sd: sd | {"model.head.norm.bias": torch.zeros(5)}), "shapes"),
     "truncated file": (_truncate, "truncated or corrupt"),
 }
 
@@ -198,7 +254,7 @@ def test_partial_loading_is_an_explicit_opt_out(saved, tmp_path, caplog):
     path = corrupted_copy(saved, tmp_path, CHECKPOINT_CASES["unexpected key"][0])
     with caplog.at_level(logging.WARNING):
         SimVLAPolicy.from_pretrained(path, strict=False)
-    assert any("head.extra" in r.message for r in caplog.records)
+    assert any("model.head.extra" in r.message for r in caplog.records)
 
 
 def test_checkpoint_features_that_do_not_match_the_weights(saved):

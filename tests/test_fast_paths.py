@@ -14,7 +14,9 @@ def test_observation_only_work_happens_once_per_chunk(tiny_smolvlm):
     policy = SimVLAPolicy(make_config(tiny_smolvlm, num_inference_steps=10)).eval()
     counts = {"context_proj": 0, "action_encoder": 0}
     for name in counts:
-        getattr(policy.head, name).register_forward_hook(lambda *a, n=name: counts.__setitem__(n, counts[n] + 1))
+        getattr(policy.model.head, name).register_forward_hook(
+            lambda *a, n=name: counts.__setitem__(n, counts[n] + 1)
+        )
     policy.predict_action_chunk(make_batch())
     assert counts == {"context_proj": 1, "action_encoder": 10}
 
@@ -65,26 +67,42 @@ def masked_reference(head: ActionHead, z, z_mask, state, x_t, t):
 
 def test_prefix_cache_variant_equals_its_masked_full_sequence():
     torch.manual_seed(0)
-    head = ActionHead(action_dim=7, state_dim=8, context_dim=24, chunk_size=10, hidden_size=32, depth=3, num_heads=4,
-                      context_attends_actions=False).eval()
+    head = ActionHead(
+        action_dim=7,
+        state_dim=8,
+        context_dim=24,
+        chunk_size=10,
+        hidden_size=32,
+        depth=3,
+        num_heads=4,
+        context_attends_actions=False,
+    ).eval()
     z, state, x_t, t = torch.randn(2, 12, 24), torch.randn(2, 8), torch.randn(2, 10, 7), torch.rand(2)
     mask = torch.ones(2, 12, dtype=torch.bool)
     mask[1, 9:] = False
     ctx = head.encode_context(z, mask, state)
     assert len(ctx.layer_kv) == 3  # context keys/values computed once, then reused by every Euler step
-    assert torch.allclose(head.velocity(ctx, x_t, t), masked_reference(head, z, mask, state, x_t, t), atol=1e-5)
-    full = ActionHead(action_dim=7, state_dim=8, context_dim=24, chunk_size=10, hidden_size=32, depth=3, num_heads=4)
+    assert torch.allclose(
+        head.velocity(ctx, x_t, t), masked_reference(head, z, mask, state, x_t, t), atol=1e-5
+    )
+    full = ActionHead(
+        action_dim=7, state_dim=8, context_dim=24, chunk_size=10, hidden_size=32, depth=3, num_heads=4
+    )
     full.load_state_dict(head.state_dict())  # same weights, paper layout: context does see actions -> differs
-    assert not torch.allclose(full.eval().velocity(full.encode_context(z, mask, state), x_t, t),
-                              head.velocity(ctx, x_t, t), atol=1e-4)
+    assert not torch.allclose(
+        full.eval().velocity(full.encode_context(z, mask, state), x_t, t),
+        head.velocity(ctx, x_t, t),
+        atol=1e-4,
+    )
 
 
 @pytest.mark.parametrize("conditioning", ["concat", "cross_attention", "adaln"])
 def test_gradient_checkpointing_gives_the_same_loss_and_gradients(tiny_smolvlm, conditioning):
     torch.manual_seed(0)
     plain = SimVLAPolicy(make_config(tiny_smolvlm, conditioning=conditioning, head_dropout=0.0)).train()
-    ckpt = SimVLAPolicy(make_config(tiny_smolvlm, conditioning=conditioning, head_dropout=0.0,
-                                    gradient_checkpointing=True)).train()
+    ckpt = SimVLAPolicy(
+        make_config(tiny_smolvlm, conditioning=conditioning, head_dropout=0.0, gradient_checkpointing=True)
+    ).train()
     ckpt.load_state_dict(plain.state_dict())
     batch = make_batch()
     la, _ = plain.forward(batch)
@@ -100,8 +118,10 @@ def test_fused_adamw_follows_the_same_trajectory(tiny_smolvlm):
     """optimizer_fused swaps in torch's fused AdamW kernel: same update rule, so the same parameters after
     a few steps (up to float rounding), through the same preset LeRobot's trainer builds."""
     torch.manual_seed(0)
-    policies = [SimVLAPolicy(make_config(tiny_smolvlm, head_dropout=0.0, optimizer_fused=fused)).train()
-                for fused in (False, True)]
+    policies = [
+        SimVLAPolicy(make_config(tiny_smolvlm, head_dropout=0.0, optimizer_fused=fused)).train()
+        for fused in (False, True)
+    ]
     policies[1].load_state_dict(policies[0].state_dict())
     initial = [p.detach().clone() for p in policies[0].parameters()]
     optimizers = [p.config.get_optimizer_preset().build(p.get_optim_params()) for p in policies]
@@ -112,11 +132,13 @@ def test_fused_adamw_follows_the_same_trajectory(tiny_smolvlm):
             opt.zero_grad()
             policy.forward(make_batch(seed=step))[0].backward()
             opt.step()
-    for (name, a), b, start in zip(policies[0].named_parameters(), policies[1].parameters(), initial, strict=True):
+    for (name, a), b, start in zip(
+        policies[0].named_parameters(), policies[1].parameters(), initial, strict=True
+    ):
         assert not torch.equal(a, start), f"{name} did not train"
         if name.endswith("attn.qkv.bias"):  # the key bias's gradient is 0 up to rounding (softmax is shift-
             keep = torch.ones_like(a, dtype=torch.bool)  # invariant), and Adam normalises that rounding noise
-            keep[a.numel() // 3: 2 * a.numel() // 3] = False
+            keep[a.numel() // 3 : 2 * a.numel() // 3] = False
             a, b = a[keep], b[keep]
         assert torch.allclose(a, b, atol=1e-6, rtol=1e-5), name
 
@@ -125,24 +147,40 @@ needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA grap
 
 
 @needs_cuda
-@pytest.mark.parametrize("variant", [{}, {"context_attends_actions": False}, {"conditioning": "cross_attention"},
-                                     {"conditioning": "adaln"}, {"inference_autocast_bf16": True}])
+@pytest.mark.parametrize(
+    "variant",
+    [
+        {},
+        {"context_attends_actions": False},
+        {"conditioning": "cross_attention"},
+        {"conditioning": "adaln"},
+        {"inference_autocast_bf16": True},
+    ],
+)
 def test_cuda_graph_replays_the_plain_path(tiny_smolvlm, variant):
     torch.manual_seed(0)
     plain = SimVLAPolicy(make_config(tiny_smolvlm, device="cuda", **variant)).cuda().eval()
     graphed = SimVLAPolicy(make_config(tiny_smolvlm, device="cuda", cuda_graph=True, **variant)).cuda().eval()
     graphed.load_state_dict(plain.state_dict())
     for batch_size, seed in [(2, 0), (2, 1), (4, 2)]:  # replay with new inputs, then a new shape (re-capture)
-        batch = {k: v.cuda() if torch.is_tensor(v) else v for k, v in make_batch(batch_size, seed=seed).items()}
+        batch = {
+            k: v.cuda() if torch.is_tensor(v) else v for k, v in make_batch(batch_size, seed=seed).items()
+        }
         noise = torch.randn(batch_size, 10, 7, device="cuda")
-        a, b = plain.predict_action_chunk(batch, noise=noise), graphed.predict_action_chunk(batch, noise=noise)
+        a, b = (
+            plain.predict_action_chunk(batch, noise=noise),
+            graphed.predict_action_chunk(batch, noise=noise),
+        )
         assert torch.allclose(a, b, atol=1e-5), (variant, batch_size, (a - b).abs().max())
     with torch.no_grad():  # in-place weight updates (fine-tuning between evals) reach the captured graph
         for p, q in zip(plain.parameters(), graphed.parameters(), strict=True):
             p.add_(0.01)
             q.add_(0.01)
-    assert torch.allclose(plain.predict_action_chunk(batch, noise=noise),
-                          graphed.predict_action_chunk(batch, noise=noise), atol=1e-5)
+    assert torch.allclose(
+        plain.predict_action_chunk(batch, noise=noise),
+        graphed.predict_action_chunk(batch, noise=noise),
+        atol=1e-5,
+    )
 
 
 def test_cuda_graph_refuses_cpu_and_compile(tiny_smolvlm):

@@ -1,5 +1,6 @@
 import pytest
 import torch
+from lerobot.policies.common.flow_matching import euler_integrate
 
 from lerobot_policy_simvla import flow_matching as fm
 from lerobot_policy_simvla.action_head import time_embedding
@@ -12,7 +13,9 @@ def test_interpolation_endpoints_and_target():
     t = torch.rand(4)
     x_t, u = fm.interpolate(x, eps, t), fm.target_velocity(x, eps)
     assert torch.allclose(u, eps - x)
-    assert torch.allclose(x_t - t.view(-1, 1, 1) * u, x, atol=1e-6)  # data recovered from x_t and the velocity
+    assert torch.allclose(
+        x_t - t.view(-1, 1, 1) * u, x, atol=1e-6
+    )  # data recovered from x_t and the velocity
 
 
 @pytest.mark.parametrize("steps", [1, 3, 10])
@@ -24,22 +27,17 @@ def test_euler_integrates_a_constant_field_exactly(steps):
         calls.append(t.clone())
         return eps - x
 
-    out = fm.euler_integrate(velocity, eps.clone(), steps)
+    out = euler_integrate(velocity, eps.clone(), steps)
     assert torch.allclose(out, x, atol=1e-5)
     assert len(calls) == steps
     assert torch.allclose(torch.stack([c[0] for c in calls]), torch.linspace(1, 1 / steps, steps))
-
-
-def test_euler_rejects_zero_steps():
-    with pytest.raises(ValueError, match="num_steps"):
-        fm.euler_integrate(lambda x, t: x, torch.zeros(1, 2, 3), 0)
 
 
 def test_time_sampling_is_beta_1_5_scaled_and_seedable():
     t = fm.sample_time(200_000, generator=torch.Generator().manual_seed(0))
     assert t.min() >= 0.001 and t.max() <= 1.0
     assert abs(t.mean().item() - (0.6 * 0.999 + 0.001)) < 0.005  # E[Beta(1.5, 1)] = 0.6
-    assert abs((t < 0.5).float().mean().item() - 0.5 ** 1.5) < 0.01  # CDF of Beta(a, 1) is u^a
+    assert abs((t < 0.5).float().mean().item() - 0.5**1.5) < 0.01  # CDF of Beta(a, 1) is u^a
     a = fm.sample_time(5, generator=torch.Generator().manual_seed(1))
     b = fm.sample_time(5, generator=torch.Generator().manual_seed(1))
     assert torch.equal(a, b)
@@ -69,3 +67,15 @@ def test_time_embedding_frequencies():
     assert torch.allclose(emb[0, :16], torch.ones(16)) and torch.allclose(emb[0, 16:], torch.zeros(16))
     freqs = 100.0 ** (-torch.arange(16) / 16)
     assert torch.allclose(emb[1], torch.cat([(0.5 * freqs).cos(), (0.5 * freqs).sin()]))
+
+
+def test_time_sampler_has_the_distribution_of_lerobots_beta_sampler():
+    """Ours draws by inverse CDF (seedable by a generator); LeRobot's through torch.distributions.Beta.
+    Same distribution: the deciles agree to sampling precision."""
+    from lerobot.policies.common.flow_matching import sample_time_beta
+
+    torch.manual_seed(0)
+    ours = fm.sample_time(200_000, alpha=1.5, t_min=0.001)
+    theirs = sample_time_beta(200_000, "cpu", alpha=1.5, beta=1.0, scale=0.999, offset=0.001)
+    q = torch.linspace(0.1, 0.9, 9)
+    assert torch.allclose(torch.quantile(ours, q), torch.quantile(theirs, q), atol=0.006)

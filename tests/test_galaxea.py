@@ -5,13 +5,15 @@ import json
 
 import pytest
 import torch
-from conftest import make_config, run_cli
+from conftest import make_batch, make_config, run_cli
+from galaxea import GALAXEA_ACTION_KEYS, GALAXEA_STATE_KEYS, write_synthetic_galaxea
 
 from lerobot_policy_simvla import SimVLAPolicy
-from lerobot_policy_simvla.galaxea import GALAXEA_ACTION_KEYS, GALAXEA_STATE_KEYS, write_synthetic_galaxea
-from lerobot_policy_simvla.keys import merge_dataset
+from lerobot_policy_simvla.dataset_tools.merge_keys import merge_dataset
 
-CAMERAS = '["observation.images.head_rgb","observation.images.left_wrist_rgb","observation.images.right_wrist_rgb"]'
+CAMERAS = (
+    '["observation.images.head_rgb","observation.images.left_wrist_rgb","observation.images.right_wrist_rgb"]'
+)
 
 
 @pytest.fixture(scope="module")
@@ -23,22 +25,49 @@ def merged(tmp_path_factory):
 
 
 def test_train_with_the_galaxea_preset_and_replay_eval(merged, tiny_florence2, tmp_path):
-    run_cli("lerobot-train", "--config_path=configs/simvla_galaxea_r1lite.json", "--dataset.repo_id=local/galaxea",
-            f"--dataset.root={merged}", "--dataset.video_backend=pyav", f"--policy.vlm_model_name={tiny_florence2}",
-            "--policy.load_vlm_weights=false", "--policy.image_size=64", "--policy.head_hidden_size=32",
-            "--policy.head_depth=2", "--policy.head_num_heads=4", "--policy.device=cpu", "--policy.dtype=float32",
-            "--steps=2", "--batch_size=2", "--num_workers=0", "--wandb.enable=false", f"--output_dir={tmp_path / 'run'}")
+    run_cli(
+        "lerobot-train",
+        "--config_path=configs/simvla_galaxea_r1lite.json",
+        "--dataset.repo_id=local/galaxea",
+        f"--dataset.root={merged}",
+        "--dataset.video_backend=pyav",
+        f"--policy.vlm_model_name={tiny_florence2}",
+        "--policy.load_vlm_weights=false",
+        "--policy.image_size=64",
+        "--policy.head_hidden_size=32",
+        "--policy.head_depth=2",
+        "--policy.head_num_heads=4",
+        "--policy.device=cpu",
+        "--policy.dtype=float32",
+        "--steps=2",
+        "--batch_size=2",
+        "--num_workers=0",
+        "--wandb.enable=false",
+        f"--output_dir={tmp_path / 'run'}",
+    )
     ckpt = tmp_path / "run" / "checkpoints" / "last" / "pretrained_model"
     config = json.loads((ckpt / "config.json").read_text())
-    assert config["chunk_size"] == 30 and config["task_segment"] == -1 and config["scheduler_warmup_steps"] == 1000
+    assert (
+        config["chunk_size"] == 30
+        and config["task_segment"] == -1
+        and config["scheduler_warmup_steps"] == 1000
+    )
     assert [k for k, _ in config["action_layout"]] == list(GALAXEA_ACTION_KEYS)
     policy = SimVLAPolicy.from_pretrained(ckpt)
     parts = policy.split_action(torch.zeros(1, 26))
     assert list(parts) == list(GALAXEA_ACTION_KEYS) and parts["action.left_arm"].shape == (1, 6)
 
-    run_cli("lerobot-eval", f"--policy.path={ckpt}", "--env.type=dataset_replay", "--env.repo_id=local/galaxea",
-            f"--env.root={merged}", "--env.episodes=[2]", "--eval.n_episodes=1", "--eval.batch_size=1",
-            f"--output_dir={tmp_path / 'eval'}")
+    run_cli(
+        "lerobot-eval",
+        f"--policy.path={ckpt}",
+        "--env.type=dataset_replay",
+        "--env.repo_id=local/galaxea",
+        f"--env.root={merged}",
+        "--env.episodes=[2]",
+        "--eval.n_episodes=1",
+        "--eval.batch_size=1",
+        f"--output_dir={tmp_path / 'eval'}",
+    )
     metrics = json.loads((tmp_path / "eval" / "replay_metrics.json").read_text())
     assert set(metrics["aggregated"]["mse"]) >= set(GALAXEA_ACTION_KEYS)  # per key (+ the whole action)
     assert all(v > 0 for v in metrics["aggregated"]["mse"].values())  # an untrained policy is not perfect
@@ -47,9 +76,10 @@ def test_train_with_the_galaxea_preset_and_replay_eval(merged, tiny_florence2, t
 
 def test_english_part_of_chinese_at_english_tasks_is_used(tiny_smolvlm):
     policy = SimVLAPolicy(make_config(tiny_smolvlm, task_segment=-1))
-    ids, _ = policy._tokenize(["把玩偶放进盒子@store the dolls in the box"], 1, "cpu")
+    batch = {k: v[:1] for k, v in make_batch().items() if k != "task"}
+    ids = policy.prepare_inputs(batch | {"task": ["把玩偶放进盒子@store the dolls in the box"]}).input_ids
     plain = SimVLAPolicy(make_config(tiny_smolvlm))
-    ref, _ = plain._tokenize(["store the dolls in the box"], 1, "cpu")
+    ref = plain.prepare_inputs(batch | {"task": ["store the dolls in the box"]}).input_ids
     assert torch.equal(ids, ref)
 
 

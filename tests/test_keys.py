@@ -3,20 +3,22 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import torch
-
-from lerobot_policy_simvla.galaxea import (
+from galaxea import (
     GALAXEA_ACTION_KEYS,
     GALAXEA_ACTION_SHAPES,
     GALAXEA_STATE_KEYS,
     GALAXEA_STATE_SHAPES,
     write_synthetic_galaxea,
 )
-from lerobot_policy_simvla.keys import LAYOUT_PATH, load_layout, merge, merge_dataset, split
+
+from lerobot_policy_simvla.action_layout import LAYOUT_FILE, read_layouts, split
+from lerobot_policy_simvla.dataset_tools.merge_keys import merge, merge_dataset
 
 LENGTHS = (7, 5, 6)
 
@@ -36,14 +38,20 @@ def _columns(root, keys) -> dict[str, np.ndarray]:
     tables = [pq.read_table(p, columns=list(keys)) for p in sorted((root / "data").rglob("*.parquet"))]
     out = {}
     for key in keys:
-        rows = [np.atleast_1d(np.asarray(v, dtype=np.float64)) for t in tables for v in t.column(key).to_pylist()]
+        rows = [
+            np.atleast_1d(np.asarray(v, dtype=np.float64)) for t in tables for v in t.column(key).to_pylist()
+        ]
         out[key] = np.stack(rows)
     return out
 
 
 def _episode_index(root) -> np.ndarray:
-    return np.concatenate([pq.read_table(p, columns=["episode_index"]).column(0).to_numpy()
-                           for p in sorted((root / "data").rglob("*.parquet"))])
+    return np.concatenate(
+        [
+            pq.read_table(p, columns=["episode_index"]).column(0).to_numpy()
+            for p in sorted((root / "data").rglob("*.parquet"))
+        ]
+    )
 
 
 STATE_ENTRY = [(k, GALAXEA_STATE_SHAPES[k]) for k in GALAXEA_STATE_KEYS]
@@ -55,8 +63,10 @@ def test_split_and_merge_are_exact_inverses():
     parts = split(x, ACTION_ENTRY)
     assert [p.shape[-1] for p in parts.values()] == [d for _, d in ACTION_ENTRY]
     assert torch.equal(merge(parts, ACTION_ENTRY), x)
-    assert all(torch.equal(a, b) for a, b in zip(split(merge(parts, ACTION_ENTRY), ACTION_ENTRY).values(),
-                                                 parts.values(), strict=True))
+    assert all(
+        torch.equal(a, b)
+        for a, b in zip(split(merge(parts, ACTION_ENTRY), ACTION_ENTRY).values(), parts.values(), strict=True)
+    )
     arr = np.random.default_rng(0).normal(size=(3, 26))
     assert np.array_equal(merge(split(arr, ACTION_ENTRY), ACTION_ENTRY), arr)
     with pytest.raises(ValueError, match="needs 26"):
@@ -67,10 +77,10 @@ def test_split_and_merge_are_exact_inverses():
 
 def test_layout_features_and_data(galaxea):
     src, dst = galaxea
-    layout = load_layout(dst)
+    layout = read_layouts(dst)
     assert layout == {"observation.state": STATE_ENTRY, "action": ACTION_ENTRY}
-    assert load_layout(src) is None
-    assert json.loads((dst / LAYOUT_PATH).read_text())["action"][0] == ["action.left_arm", 6]
+    assert read_layouts(src) is None
+    assert json.loads((dst / LAYOUT_FILE).read_text())["action"][0] == ["action.left_arm", 6]
 
     info = json.loads((dst / "meta/info.json").read_text())
     features = info["features"]
@@ -88,9 +98,15 @@ def test_layout_features_and_data(galaxea):
     for target, entry in layout.items():
         for key, part in split(dst_cols[target], entry).items():
             assert np.array_equal(part, src_cols[key]), key
-    assert np.array_equal(dst_cols["observation.state.chassis.imu"], src_cols["observation.state.chassis.imu"])
-    src_img = pq.read_table(sorted((src / "data").rglob("*.parquet"))[0], columns=["observation.images.head_rgb"])
-    dst_img = pq.read_table(sorted((dst / "data").rglob("*.parquet"))[0], columns=["observation.images.head_rgb"])
+    assert np.array_equal(
+        dst_cols["observation.state.chassis.imu"], src_cols["observation.state.chassis.imu"]
+    )
+    src_img = pq.read_table(
+        sorted((src / "data").rglob("*.parquet"))[0], columns=["observation.images.head_rgb"]
+    )
+    dst_img = pq.read_table(
+        sorted((dst / "data").rglob("*.parquet"))[0], columns=["observation.images.head_rgb"]
+    )
     assert src_img.equals(dst_img)
     assert pq.ParquetFile(sorted((dst / "data").rglob("*.parquet"))[0]).num_row_groups == len(LENGTHS)
 
@@ -112,7 +128,9 @@ def test_merged_stats_equal_stats_recomputed_from_data(galaxea):
     for target in ("observation.state", "action"):
         assert set(stats[target]) == {"min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"}
         for name, value in recomputed[target].items():
-            np.testing.assert_allclose(stats[target][name], value, rtol=1e-6, atol=1e-9, err_msg=f"{target}/{name}")
+            np.testing.assert_allclose(
+                stats[target][name], value, rtol=1e-6, atol=1e-9, err_msg=f"{target}/{name}"
+            )
 
     # Per-episode stats in meta/episodes are merged the same way.
     ep_table = pq.read_table(sorted((dst / "meta/episodes").rglob("*.parquet"))[0])
@@ -123,8 +141,10 @@ def test_merged_stats_equal_stats_recomputed_from_data(galaxea):
             np.testing.assert_allclose(got, ep_stats["action"][name], rtol=1e-6, atol=1e-9)
 
     # Untouched features keep their stats.
-    assert np.array_equal(stats["observation.state.chassis.imu"]["mean"],
-                          load_stats(src)["observation.state.chassis.imu"]["mean"])
+    assert np.array_equal(
+        stats["observation.state.chassis.imu"]["mean"],
+        load_stats(src)["observation.state.chassis.imu"]["mean"],
+    )
 
 
 def test_merged_dataset_loads_with_action_chunks(galaxea):
@@ -172,28 +192,48 @@ def test_clear_errors(galaxea, tmp_path):
 
 
 def test_sources_are_never_modified(galaxea, tmp_path):
-    """dst shares files with src through hard links; merging an already merged dataset must not write into src."""
+    """dst shares files with src through hard links; merging an already merged dataset must not write
+    into src."""
     import hashlib
 
     _, merged = galaxea
 
     def digest(root):
-        return {p.relative_to(root): hashlib.sha256(p.read_bytes()).hexdigest() for p in root.rglob("*") if p.is_file()}
+        return {
+            p.relative_to(root): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in root.rglob("*")
+            if p.is_file()
+        }
 
     before = digest(merged)
-    merge_dataset(merged, tmp_path / "again", ["observation.state"], ["action", "observation.state.chassis.imu"])
+    merge_dataset(
+        merged, tmp_path / "again", ["observation.state"], ["action", "observation.state.chassis.imu"]
+    )
     assert digest(merged) == before
-    assert load_layout(tmp_path / "again")["action"] == [("action", 26), ("observation.state.chassis.imu", 10)]
+    assert read_layouts(tmp_path / "again")["action"] == [
+        ("action", 26),
+        ("observation.state.chassis.imu", 10),
+    ]
 
 
 def test_cli(galaxea, tmp_path):
     src, _ = galaxea
     proc = subprocess.run(
-        [sys.executable, "-m", "lerobot_policy_simvla.keys", "--src", str(src), "--dst", str(tmp_path / "m"),
-         "--state-keys", "observation.state.left_arm,observation.state.left_gripper",
-         "--action-keys", "action.left_arm,action.left_gripper"],
-        capture_output=True, text=True, timeout=300,
+        [
+            str(Path(sys.executable).parent / "simvla-merge-keys"),
+            "--src",
+            str(src),
+            "--dst",
+            str(tmp_path / "m"),
+            "--state-keys",
+            "observation.state.left_arm,observation.state.left_gripper",
+            "--action-keys",
+            "action.left_arm,action.left_gripper",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "action (7 dims)" in proc.stdout
-    assert load_layout(tmp_path / "m")["action"] == [("action.left_arm", 6), ("action.left_gripper", 1)]
+    assert read_layouts(tmp_path / "m")["action"] == [("action.left_arm", 6), ("action.left_gripper", 1)]

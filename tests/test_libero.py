@@ -19,8 +19,8 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_policy_simvla.libero import offline
-from lerobot_policy_simvla.libero.offline import LiberoSetupError, prepare_offline_libero
+from lerobot_policy_simvla.dataset_tools.libero import offline
+from lerobot_policy_simvla.dataset_tools.libero.offline import LiberoSetupError, prepare_offline_libero
 
 PLUGINS = Path(__file__).parent / "plugins"
 LEROBOT_EVAL = str(Path(sys.executable).with_name("lerobot-eval"))
@@ -57,11 +57,19 @@ def sandbox(tmp_path_factory):
     """
     root = tmp_path_factory.mktemp("libero")
     with pytest.MonkeyPatch.context() as mp:
-        for name, sub in (("HOME", "home"), ("LIBERO_CONFIG_PATH", "libero_config"), ("HF_HOME", "hf_home"),
-                          ("HF_LEROBOT_HOME", "hf_lerobot")):
+        for name, sub in (
+            ("HOME", "home"),
+            ("LIBERO_CONFIG_PATH", "libero_config"),
+            ("HF_HOME", "hf_home"),
+            ("HF_LEROBOT_HOME", "hf_lerobot"),
+        ):
             mp.setenv(name, str(root / sub))
-        for name, value in (("HF_HUB_OFFLINE", "1"), ("MUJOCO_GL", "egl"), ("PYOPENGL_PLATFORM", "egl"),
-                            ("WANDB_MODE", "disabled")):
+        for name, value in (
+            ("HF_HUB_OFFLINE", "1"),
+            ("MUJOCO_GL", "egl"),
+            ("PYOPENGL_PLATFORM", "egl"),
+            ("WANDB_MODE", "disabled"),
+        ):
             mp.setenv(name, value)
         mp.setenv("PYTHONPATH", os.pathsep.join(p for p in (str(PLUGINS), os.environ.get("PYTHONPATH")) if p))
         mp.syspath_prepend(str(PLUGINS))
@@ -75,7 +83,17 @@ def demos(sandbox):
     """Two scripted demos recorded through the record CLI: (dataset root, CLI stdout)."""
     root = sandbox / "demos"
     start = time.monotonic()
-    proc = _run([sys.executable, "-m", "lerobot_policy_simvla.libero.record", "--root", str(root), "--episodes", "2"])
+    proc = _run(
+        [
+            sys.executable,
+            "-m",
+            "lerobot_policy_simvla.dataset_tools.libero.record",
+            "--root",
+            str(root),
+            "--episodes",
+            "2",
+        ]
+    )
     print("".join(f"\n  {line}" for line in proc.stdout.splitlines() if line.startswith("[record]")))
     print(f"recording 2 demos took {time.monotonic() - start:.0f}s")
     return root, proc.stdout
@@ -170,12 +188,14 @@ def test_recorded_demos_read_back(demos):
     first, last = dataset[0], dataset[lengths[0] - 1]
     for key in dataset.meta.video_keys:
         assert first[key].shape == (3, 256, 256) and first[key].dtype == torch.float32
-        assert 0.0 <= first[key].min() and first[key].max() <= 1.0 and first[key].std() > 0.05
+        assert first[key].min() >= 0.0 and first[key].max() <= 1.0 and first[key].std() > 0.05
     assert first["observation.state"].shape == (8,) and first["action"].shape == (7,)
     assert first["task"] == TASK0
     actions = torch.stack([torch.as_tensor(a) for a in dataset.hf_dataset["action"][: lengths[0]]])
     assert actions.abs().max() <= 1.0
-    assert actions[0, 6] == -1.0 and (actions[:, 6] == 1.0).any() and actions[-1, 6] == -1.0  # open, close, open
+    assert (
+        actions[0, 6] == -1.0 and (actions[:, 6] == 1.0).any() and actions[-1, 6] == -1.0
+    )  # open, close, open
     assert (last["observation.state"][:3] - first["observation.state"][:3]).norm() > 0.05  # the arm moved
 
 
@@ -183,19 +203,34 @@ def test_replayed_demo_succeeds_in_lerobot_eval(sandbox, replay_checkpoint, tmp_
     ckpt, n_actions = replay_checkpoint
     task_log, out = tmp_path / "tasks.jsonl", tmp_path / "eval"
     start = time.monotonic()
-    _run([
-        LEROBOT_EVAL, f"--policy.path={ckpt}", *PLUGIN_FLAGS, f"--policy.task_log={task_log}",
-        "--env.type=libero", "--env.task=libero_spatial", "--env.task_ids=[0]",
-        "--env.observation_height=256", "--env.observation_width=256", f"--env.episode_length={n_actions + 20}",
-        "--eval.n_episodes=1", "--eval.batch_size=1", f"--output_dir={out}",
-    ])
+    _run(
+        [
+            LEROBOT_EVAL,
+            f"--policy.path={ckpt}",
+            *PLUGIN_FLAGS,
+            f"--policy.task_log={task_log}",
+            "--env.type=libero",
+            "--env.task=libero_spatial",
+            "--env.task_ids=[0]",
+            "--env.observation_height=256",
+            "--env.observation_width=256",
+            f"--env.episode_length={n_actions + 20}",
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            f"--output_dir={out}",
+        ]
+    )
     print(f"lerobot-eval (libero, replay) took {time.monotonic() - start:.0f}s")
 
     info = json.loads((out / "eval_info.json").read_text())
     assert info["overall"]["pc_success"] == 100.0 and info["overall"]["n_episodes"] == 1
     assert info["per_group"]["libero_spatial"]["pc_success"] == 100.0
     (task,) = info["per_task"]
-    assert (task["task_group"], task["task_id"], task["metrics"]["successes"]) == ("libero_spatial", 0, [True])
+    assert (task["task_group"], task["task_id"], task["metrics"]["successes"]) == (
+        "libero_spatial",
+        0,
+        [True],
+    )
     assert all(Path(p).is_file() for p in info["overall"]["video_paths"])
     calls = [json.loads(line) for line in task_log.read_text().splitlines()]
     assert len(calls) == n_actions  # success exactly where the recorded demo ended: a faithful replay
@@ -209,7 +244,9 @@ def test_libero_pro_config_validation():
     from lerobot_policy_simvla.envs.libero_pro import LiberoProEnvConfig
 
     assert LiberoProEnvConfig(task="libero_spatial,libero_10", perturbation="swap").suites == [
-        "libero_spatial_swap", "libero_10_swap"]
+        "libero_spatial_swap",
+        "libero_10_swap",
+    ]
     with pytest.raises(ValueError, match="perturbation must be one of"):
         LiberoProEnvConfig(perturbation="noise")
     with pytest.raises(ValueError, match="unperturbed suites"):
@@ -238,12 +275,24 @@ def test_libero_pro_lan_eval_sends_the_perturbed_instruction(sandbox, replay_che
     ckpt, _ = replay_checkpoint
     task_log, out = tmp_path / "tasks.jsonl", tmp_path / "eval"
     start = time.monotonic()
-    _run([
-        LEROBOT_EVAL, f"--policy.path={ckpt}", *PLUGIN_FLAGS, f"--policy.task_log={task_log}",
-        "--env.type=libero_pro", "--env.task=libero_spatial", "--env.perturbation=lan", "--env.task_ids=[0]",
-        "--env.observation_height=256", "--env.observation_width=256", "--env.episode_length=5",
-        "--eval.n_episodes=1", "--eval.batch_size=1", f"--output_dir={out}",
-    ])
+    _run(
+        [
+            LEROBOT_EVAL,
+            f"--policy.path={ckpt}",
+            *PLUGIN_FLAGS,
+            f"--policy.task_log={task_log}",
+            "--env.type=libero_pro",
+            "--env.task=libero_spatial",
+            "--env.perturbation=lan",
+            "--env.task_ids=[0]",
+            "--env.observation_height=256",
+            "--env.observation_width=256",
+            "--env.episode_length=5",
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            f"--output_dir={out}",
+        ]
+    )
     print(f"lerobot-eval (libero_pro lan, 5 steps) took {time.monotonic() - start:.0f}s")
 
     info = json.loads((out / "eval_info.json").read_text())
@@ -262,28 +311,55 @@ def test_converted_authors_checkpoint_runs_in_lerobot_eval(sandbox, tiny_smolvlm
     """simvla-convert output (synthetic release layout) straight into `lerobot-eval --env.type=libero`."""
     from test_convert import upstream_checkpoint
 
-    from lerobot_policy_simvla.convert import convert
+    from lerobot_policy_simvla.tools.convert import convert
 
     src, _ = upstream_checkpoint(tmp_path / "upstream", tiny_smolvlm)
     out = convert(str(src), str(src / "libero_norm.json"), str(tmp_path / "converted"), vlm=str(tiny_smolvlm))
-    _run([LEROBOT_EVAL, f"--policy.path={out}", "--env.type=libero", "--env.task=libero_spatial",
-          "--env.task_ids=[0]", "--env.episode_length=10", "--eval.n_episodes=1", "--eval.batch_size=1",
-          "--eval.use_async_envs=false", f"--output_dir={tmp_path / 'eval'}"])
+    _run(
+        [
+            LEROBOT_EVAL,
+            f"--policy.path={out}",
+            "--env.type=libero",
+            "--env.task=libero_spatial",
+            "--env.task_ids=[0]",
+            "--env.episode_length=10",
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            "--eval.use_async_envs=false",
+            f"--output_dir={tmp_path / 'eval'}",
+        ]
+    )
     overall = json.loads((tmp_path / "eval" / "eval_info.json").read_text())["overall"]
-    assert EVAL_INFO_FIELDS <= set(overall) and overall["n_episodes"] == 1
+    assert set(overall) >= EVAL_INFO_FIELDS and overall["n_episodes"] == 1
 
 
 def test_quickstart_stages_at_ci_size(sandbox, tmp_path):
     """The README's main job, shrunk: record 1 demo, train 10 steps, evaluate 1 short episode."""
     out = tmp_path / "qs"
-    proc = _run([sys.executable, str(Path(__file__).parents[1] / "examples" / "libero_quickstart.py"),
-                 "--out", str(out), "--episodes", "1", "--steps", "10", "--batch-size", "4",
-                 "--eval-episodes", "1", "--episode-length", "15"], timeout=900)
+    proc = _run(
+        [
+            sys.executable,
+            str(Path(__file__).parents[1] / "examples" / "libero_quickstart.py"),
+            "--out",
+            str(out),
+            "--episodes",
+            "1",
+            "--steps",
+            "10",
+            "--batch-size",
+            "4",
+            "--eval-episodes",
+            "1",
+            "--episode-length",
+            "15",
+        ],
+        timeout=900,
+    )
     summary = json.loads((out / "summary.json").read_text())
     assert {"record_s", "train_s", "eval_s", "success_rate_pct"} <= set(summary)
     assert (out / "dataset" / "meta" / "info.json").is_file()
     assert (Path(summary["checkpoint"]) / "model.safetensors").is_file()
     overall = json.loads(Path(summary["eval_info"]).read_text())["overall"]
-    assert EVAL_INFO_FIELDS <= set(overall) and overall["n_episodes"] == 1
+    assert set(overall) >= EVAL_INFO_FIELDS and overall["n_episodes"] == 1
     assert list((out / "eval" / "videos").rglob("*.mp4"))
     assert "% success over 1 episodes" in proc.stdout

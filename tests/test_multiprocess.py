@@ -27,16 +27,37 @@ def launch(launcher: str, dataset: Path, vlm: Path, out: Path, *probe_flags: str
     if launcher == "torchrun":
         cmd = [str(BIN / "torchrun"), "--standalone", "--nproc_per_node=2"]
     else:  # what LeRobot documents for multi-GPU; on a CPU-only machine it runs the same gloo processes
-        cmd = [str(BIN / "accelerate"), "launch", "--multi_gpu", "--num_processes=2", "--num_machines=1",
-               "--mixed_precision=no", "--dynamo_backend=no", "--main_process_port=0"]
-    cmd += [str(PROBE), f"--probe_out={out / 'dump'}", *probe_flags,
-            "--policy.type=simvla", "--dataset.repo_id=local/tiny", f"--dataset.root={dataset}",
-            *tiny_policy_flags(vlm), f"--steps={STEPS}", f"--batch_size={BATCH}", "--num_workers=0",
-            "--wandb.enable=false", f"--output_dir={out / 'run'}", "--log_freq=1", "--save_checkpoint=false"]
+        cmd = [
+            str(BIN / "accelerate"),
+            "launch",
+            "--multi_gpu",
+            "--num_processes=2",
+            "--num_machines=1",
+            "--mixed_precision=no",
+            "--dynamo_backend=no",
+            "--main_process_port=0",
+        ]
+    cmd += [
+        str(PROBE),
+        f"--probe_out={out / 'dump'}",
+        *probe_flags,
+        "--policy.type=simvla",
+        "--dataset.repo_id=local/tiny",
+        f"--dataset.root={dataset}",
+        *tiny_policy_flags(vlm),
+        f"--steps={STEPS}",
+        f"--batch_size={BATCH}",
+        "--num_workers=0",
+        "--wandb.enable=false",
+        f"--output_dir={out / 'run'}",
+        "--log_freq=1",
+        "--save_checkpoint=false",
+    ]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
     # Own process group: on a timeout the launcher *and* its worker ranks are killed, no orphans left.
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-                            start_new_session=True)
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True
+    )
     try:
         log, _ = proc.communicate(timeout=TIMEOUT_S)
     except subprocess.TimeoutExpired:
@@ -66,7 +87,7 @@ def test_two_ranks_train_the_same_model(launcher, tiny_dataset, tiny_smolvlm, tm
     assert f"effective batch size: {2 * BATCH}" in log
     metas, states = load_ranks(tmp_path)
     assert [m["rank"] for m in metas] == [0, 1] and all(m["world_size"] == 2 for m in metas)
-    assert all(m["backend"] == "gloo" and m["train_steps"] == STEPS for m in metas)
+    assert all(m["backend"] == "gloo" and m["training_forward_passes"] == STEPS for m in metas)
     # Each rank saw its own shard of every global batch: BATCH samples per step, none shared.
     for step0, step1 in zip(metas[0]["indices"], metas[1]["indices"], strict=True):
         assert len(step0) == len(step1) == BATCH and not set(step0) & set(step1)
@@ -79,5 +100,5 @@ def test_without_gradient_sync_the_ranks_diverge(tiny_dataset, tiny_smolvlm, tmp
     metas, states = load_ranks(tmp_path)
     assert all(m["ddp_sync_disabled"] for m in metas)
     diff = differing(states)
-    trainable = [k for k in states[0] if k != "train_steps"]
+    trainable = [k for k in states[0] if k != "training_forward_passes"]
     assert len(diff) > 0.9 * len(trainable), f"only {len(diff)}/{len(trainable)} tensors differ"

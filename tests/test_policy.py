@@ -18,13 +18,13 @@ def policy(tiny_smolvlm):
 
 def count_vlm_calls(policy):
     calls = []
-    original = policy.vlm.encode
+    original = policy.model.vlm.encode
 
     def counting(*a, **k):
         calls.append(1)
         return original(*a, **k)
 
-    policy.vlm.encode = counting
+    policy.model.vlm.encode = counting
     return calls
 
 
@@ -96,7 +96,9 @@ def test_save_and_from_pretrained_give_identical_actions(policy, tmp_path, tiny_
     assert (tmp_path / "ckpt" / "vlm" / "tokenizer.json").is_file()
     loaded = SimVLAPolicy.from_pretrained(tmp_path / "ckpt")
     batch, noise = make_batch(), torch.randn(2, 10, 7)
-    assert torch.equal(policy.predict_action_chunk(batch, noise=noise), loaded.predict_action_chunk(batch, noise=noise))
+    assert torch.equal(
+        policy.predict_action_chunk(batch, noise=noise), loaded.predict_action_chunk(batch, noise=noise)
+    )
     assert not loaded.training
 
 
@@ -104,8 +106,8 @@ def test_pretrained_vlm_weights_are_loaded(tiny_smolvlm):
     from transformers import AutoModel
 
     reference = AutoModel.from_pretrained(tiny_smolvlm).state_dict()
-    loaded = SimVLAPolicy(make_config(tiny_smolvlm, load_vlm_weights=True)).vlm.model.state_dict()
-    random = SimVLAPolicy(make_config(tiny_smolvlm, load_vlm_weights=False)).vlm.model.state_dict()
+    loaded = SimVLAPolicy(make_config(tiny_smolvlm, load_vlm_weights=True)).model.vlm.model.state_dict()
+    random = SimVLAPolicy(make_config(tiny_smolvlm, load_vlm_weights=False)).model.vlm.model.state_dict()
     key = "text_model.layers.0.self_attn.q_proj.weight"
     assert torch.equal(loaded[key], reference[key])
     assert not torch.equal(random[key], reference[key])
@@ -113,7 +115,7 @@ def test_pretrained_vlm_weights_are_loaded(tiny_smolvlm):
 
 def test_optimizer_groups_give_the_vlm_a_tenth_of_the_lr(policy):
     groups = policy.get_optim_params()
-    vlm_ids = {id(p) for p in policy.vlm.parameters()}
+    vlm_ids = {id(p) for p in policy.model.vlm.parameters()}
     assert all(id(p) not in vlm_ids for p in groups[0]["params"])
     assert {id(p) for p in groups[1]["params"]} == vlm_ids
     assert groups[1]["lr"] == pytest.approx(2e-4 * 0.1)
@@ -125,8 +127,8 @@ def test_freeze_vlm(tiny_smolvlm):
     policy = SimVLAPolicy(make_config(tiny_smolvlm, freeze_vlm=True)).train()
     loss, _ = policy.forward(make_batch())
     loss.backward()
-    assert all(p.grad is None for p in policy.vlm.parameters())
-    assert any(p.grad is not None for p in policy.head.parameters())
+    assert all(p.grad is None for p in policy.model.vlm.parameters())
+    assert any(p.grad is not None for p in policy.model.head.parameters())
     assert len(policy.get_optim_params()) == 1
 
 
@@ -134,7 +136,9 @@ def test_vlm_freeze_steps_trains_only_action_encoder_decoder_first(tiny_smolvlm)
     policy = SimVLAPolicy(make_config(tiny_smolvlm, vlm_freeze_steps=1)).train()
     policy.forward(make_batch())[0].backward()
     trained = {n for n, p in policy.named_parameters() if p.grad is not None}
-    assert trained and all(n.startswith(("head.action_encoder.", "head.action_decoder.")) for n in trained)
+    assert trained and all(
+        n.startswith(("model.head.action_encoder.", "model.head.action_decoder.")) for n in trained
+    )
     policy.zero_grad(set_to_none=True)  # one training step done: the warm-up is over
     policy.forward(make_batch())[0].backward()
     assert all(p.grad is not None for n, p in policy.named_parameters() if n.startswith("vlm."))
@@ -150,31 +154,38 @@ def test_florence2_backbone_trains_one_step(tiny_florence2, conditioning):
     opt.step()
     assert torch.isfinite(loss) and info["loss"] > 0
     changed = {n for n, p in policy.named_parameters() if not torch.equal(before[n], p)}
-    assert any(n.startswith("vlm.vision_tower") for n in changed) and any(n.startswith("vlm.encoder") for n in changed)
-    assert any(n.startswith("head.") for n in changed)
+    assert any(n.startswith("model.vlm.vision_tower") for n in changed)
+    assert any(n.startswith("model.vlm.encoder") for n in changed)
+    assert any(n.startswith("model.head.") for n in changed)
 
 
 def test_text_padding_is_masked_in_the_vlm(policy, tiny_smolvlm):
     """With mask_padding (the fix) the fused tokens of real text do not depend on pad positions."""
     batch = make_batch()
-    images = policy._prepare_images(batch, 2)
-    ids, mask = policy._tokenize(batch["task"], 2, "cpu")
+    inputs = policy.prepare_inputs(batch)
+    images, ids, mask = inputs.images, inputs.input_ids, inputs.text_mask
     ids2 = ids.clone()
     ids2[~mask] = 5  # different pad ids
-    z, _ = policy.vlm.encode(images, torch.ones(2, 2, dtype=torch.bool), ids, mask)
-    z2, _ = policy.vlm.encode(images, torch.ones(2, 2, dtype=torch.bool), ids2, mask)
+    z, _ = policy.model.vlm.encode(images, torch.ones(2, 2, dtype=torch.bool), ids, mask)
+    z2, _ = policy.model.vlm.encode(images, torch.ones(2, 2, dtype=torch.bool), ids2, mask)
     n_img = z.shape[1] - ids.shape[1]
     real = torch.cat([torch.ones(2, n_img, dtype=torch.bool), mask], 1)
     assert torch.allclose(z[real], z2[real], atol=1e-5)
 
 
 def test_processors_normalize_and_unnormalize(policy):
-    stats = {"observation.state": {"mean": torch.full((8,), 2.0), "std": torch.full((8,), 4.0)},
-             "action": {"mean": torch.full((7,), 1.0), "std": torch.full((7,), 0.5)}}
+    stats = {
+        "observation.state": {"mean": torch.full((8,), 2.0), "std": torch.full((8,), 4.0)},
+        "action": {"mean": torch.full((7,), 1.0), "std": torch.full((7,), 0.5)},
+    }
     pre, post = make_simvla_pre_post_processors(policy.config, stats)
     names = [s.__class__.__name__ for s in pre.steps]
-    assert names == ["RenameObservationsProcessorStep", "AddBatchDimensionProcessorStep", "DeviceProcessorStep",
-                     "NormalizerProcessorStep"]
+    assert names == [
+        "RenameObservationsProcessorStep",
+        "AddBatchDimensionProcessorStep",
+        "DeviceProcessorStep",
+        "NormalizerProcessorStep",
+    ]
     batch = make_batch()
     out = pre(dict(batch))
     assert torch.allclose(out["observation.state"], (batch["observation.state"] - 2.0) / 4.0, atol=1e-6)
@@ -186,12 +197,12 @@ def test_processors_normalize_and_unnormalize(policy):
 def test_invalid_views_are_masked_out(policy):
     """Valid views form a prefix; an invalid view's pixels cannot reach the other tokens."""
     batch = make_batch()
-    images = policy._prepare_images(batch, 2)
-    ids, mask = policy._tokenize(batch["task"], 2, "cpu")
+    inputs = policy.prepare_inputs(batch)
+    images, ids, mask = inputs.images, inputs.input_ids, inputs.text_mask
     view_mask = torch.tensor([[True, True], [True, False]])
-    z, z_mask = policy.vlm.encode(images, view_mask, ids, mask)
+    z, z_mask = policy.model.vlm.encode(images, view_mask, ids, mask)
     other = images.clone()
     other[1, 1] = torch.randn_like(other[1, 1])
-    z2, _ = policy.vlm.encode(other, view_mask, ids, mask)
+    z2, _ = policy.model.vlm.encode(other, view_mask, ids, mask)
     assert torch.allclose(z[z_mask], z2[z_mask], atol=1e-5)
     assert not z_mask[1, 16:32].any() and z_mask[0, 16:32].all()  # 16 tokens per 64 px view of the tiny VLM

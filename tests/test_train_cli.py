@@ -17,9 +17,18 @@ STEP_LOSS = re.compile(r"step:(\d+) .*?loss:([0-9.]+)")
 
 
 def train_flags(dataset: Path, vlm: Path, out: Path, steps: int, **extra) -> list[str]:
-    flags = ["--policy.type=simvla", "--dataset.repo_id=local/tiny", f"--dataset.root={dataset}",
-             *tiny_policy_flags(vlm), f"--steps={steps}", "--batch_size=4", "--num_workers=0",
-             "--wandb.enable=false", f"--output_dir={out}", "--log_freq=1"]
+    flags = [
+        "--policy.type=simvla",
+        "--dataset.repo_id=local/tiny",
+        f"--dataset.root={dataset}",
+        *tiny_policy_flags(vlm),
+        f"--steps={steps}",
+        "--batch_size=4",
+        "--num_workers=0",
+        "--wandb.enable=false",
+        f"--output_dir={out}",
+        "--log_freq=1",
+    ]
     return flags + [f"--{k}={v}" for k, v in extra.items()]
 
 
@@ -28,14 +37,22 @@ def losses(log: str) -> dict[int, str]:
 
 
 def test_train_checkpoint_load_and_identical_actions(tiny_dataset, tiny_smolvlm, tmp_path):
-    proc = run_cli("lerobot-train", *train_flags(tiny_dataset, tiny_smolvlm, tmp_path / "run", 4, save_freq=4))
+    proc = run_cli(
+        "lerobot-train", *train_flags(tiny_dataset, tiny_smolvlm, tmp_path / "run", 4, save_freq=4)
+    )
     assert len(losses(proc.stdout + proc.stderr)) == 4
     ckpt = tmp_path / "run" / "checkpoints" / "last" / "pretrained_model"
-    for name in ["config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json",
-                 "vlm/config.json", "vlm/tokenizer.json"]:
+    for name in [
+        "config.json",
+        "model.safetensors",
+        "policy_preprocessor.json",
+        "policy_postprocessor.json",
+        "vlm/config.json",
+        "vlm/tokenizer.json",
+    ]:
         assert (ckpt / name).is_file(), name
     a, b = SimVLAPolicy.from_pretrained(ckpt), SimVLAPolicy.from_pretrained(ckpt)
-    assert int(a.train_steps) == 4
+    assert int(a.training_forward_passes) == 4
     batch = make_batch()
     torch.manual_seed(0)
     act_a = a.select_action(batch)
@@ -45,18 +62,26 @@ def test_train_checkpoint_load_and_identical_actions(tiny_dataset, tiny_smolvlm,
 
 
 def test_killed_run_resumes_on_the_same_loss_trajectory(tiny_dataset, tiny_smolvlm, tmp_path):
-    """Also runs the fused AdamW preset: its optimizer type must parse back from train_config.json on resume."""
+    """Also runs the fused AdamW preset: its optimizer type must parse back from train_config.json on
+    resume."""
     steps = 60
     fused = {"policy.optimizer_fused": "true"}
-    full = run_cli("lerobot-train", *train_flags(tiny_dataset, tiny_smolvlm, tmp_path / "full", steps, save_freq=5,
-                                                 **fused))
+    full = run_cli(
+        "lerobot-train",
+        *train_flags(tiny_dataset, tiny_smolvlm, tmp_path / "full", steps, save_freq=5, **fused),
+    )
     reference = losses(full.stdout + full.stderr)
     assert len(reference) == steps
 
     out = tmp_path / "killed"
-    proc = subprocess.Popen([str(BIN / "lerobot-train"), *train_flags(tiny_dataset, tiny_smolvlm, out, steps,
-                                                                         save_freq=5, **fused)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [
+            str(BIN / "lerobot-train"),
+            *train_flags(tiny_dataset, tiny_smolvlm, out, steps, save_freq=5, **fused),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     last = out / "checkpoints" / "last"
     deadline = time.time() + 600
     while not last.exists() and proc.poll() is None and time.time() < deadline:
@@ -67,7 +92,9 @@ def test_killed_run_resumes_on_the_same_loss_trajectory(tiny_dataset, tiny_smolv
     train_config = json.loads((last / "pretrained_model" / "train_config.json").read_text())
     assert train_config["optimizer"]["type"] == "simvla_adamw_fused"
     assert killed_at < steps, "the run finished before it could be killed"
-    resumed = run_cli("lerobot-train", f"--config_path={last}/pretrained_model/train_config.json", "--resume=true")
+    resumed = run_cli(
+        "lerobot-train", f"--config_path={last}/pretrained_model/train_config.json", "--resume=true"
+    )
     after = losses(resumed.stdout + resumed.stderr)
     assert min(after) == killed_at + 1 and max(after) == steps
     assert after == {s: reference[s] for s in after}  # same data order, noise, t and dropout per step
@@ -75,8 +102,9 @@ def test_killed_run_resumes_on_the_same_loss_trajectory(tiny_dataset, tiny_smolv
 
 def test_overfits_a_handful_of_frames(tiny_smolvlm, tmp_path):
     dataset = write_dataset(tmp_path / "few", episodes=1, length=8)
-    flags = train_flags(dataset, tiny_smolvlm, tmp_path / "run", 400, save_checkpoint="false", log_freq=50,
-                        batch_size=8)
+    flags = train_flags(
+        dataset, tiny_smolvlm, tmp_path / "run", 400, save_checkpoint="false", log_freq=50, batch_size=8
+    )
     flags = [f for f in flags if f not in ("--policy.head_hidden_size=32", "--batch_size=4", "--log_freq=1")]
     flags += ["--policy.head_hidden_size=64", "--policy.head_dropout=0", "--policy.optimizer_lr=1e-3"]
     proc = run_cli("lerobot-train", *flags)

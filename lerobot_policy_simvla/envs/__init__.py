@@ -1,2 +1,5 @@
+# Imported for their side effect: importing registers the env types with lerobot.
 from .dataset_replay import DatasetReplayEnvConfig
 from .libero_pro import LiberoProEnvConfig
+
+__all__ = ["DatasetReplayEnvConfig", "LiberoProEnvConfig"]

@@ -10,7 +10,7 @@ frame. lerobot-eval keeps only rewards and successes in `eval_info.json`, so:
     episode's `sum_reward` is minus its action MSE, and `avg_sum_reward` minus the mean over
     episodes; there is no success criterion (`pc_success` stays 0);
   * per-key MSE and L1 (keys from `meta/simvla_key_layout.json` when the dataset was merged by
-    `lerobot_policy_simvla.keys`, else the single `action`) go to `replay_metrics.json` next to
+    `simvla-merge-keys`, else the single `action`) go to `replay_metrics.json` next to
     `eval_info.json` (or `--env.metrics_path`). Adding them to `eval_info.json` itself would need
     a patched lerobot: `eval_policy` rebuilds its per-episode records from rewards and successes
     only and never reads the env's `info`.
@@ -37,12 +37,12 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.processor import PolicyProcessorPipeline, RenameObservationsProcessorStep
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE, OBS_STR
 
-from lerobot_policy_simvla.keys import load_layout
+from ..action_layout import read_layouts, split
+from ..dataset_tools.merge_keys import FLOAT_DTYPES
 
 logger = logging.getLogger(__name__)
 
 METRICS_FILE = "replay_metrics.json"
-FLOAT_DTYPES = ("float16", "float32", "float64")
 
 
 def observation_keys(meta) -> tuple[dict[str, str], dict[str, str]]:
@@ -55,7 +55,9 @@ def observation_keys(meta) -> tuple[dict[str, str], dict[str, str]]:
     cameras = {}
     for key in meta.camera_keys:
         if key in meta.depth_keys:
-            logger.warning("dataset_replay skips depth camera %s: lerobot-eval only accepts uint8 images.", key)
+            logger.warning(
+                "dataset_replay skips depth camera %s: lerobot-eval only accepts uint8 images.", key
+            )
             continue
         prefix = OBS_IMAGES + "."
         cameras[key] = key[len(prefix) :] if key.startswith(prefix) else key[len(OBS_STR) + 1 :]
@@ -71,7 +73,9 @@ def observation_keys(meta) -> tuple[dict[str, str], dict[str, str]]:
     names = list(cameras.values())
     clashes = {n for n in names if names.count(n) > 1}
     if clashes:
-        raise ValueError(f"Cameras {[k for k, n in cameras.items() if n in clashes]} map to the same env name.")
+        raise ValueError(
+            f"Cameras {[k for k, n in cameras.items() if n in clashes]} map to the same env name."
+        )
     return cameras, states
 
 
@@ -101,10 +105,8 @@ class ReplayReport:
         record = {"episode_index": episode_index, "task": task, "n_steps": int(sq_err.shape[0])}
         for name, err in (("mse", sq_err), ("l1", abs_err)):
             record[name] = {ACTION: float(err.mean())}
-            start = 0
-            for key, dim in self.layout:
-                record[name][key] = float(err[:, start : start + dim].mean())
-                start += dim
+            for key, part in split(err, self.layout).items():
+                record[name][key] = float(part.mean())
         with self._lock:
             self.rollouts.append(record)
             summary = self.summary()
@@ -114,7 +116,8 @@ class ReplayReport:
         logger.info("dataset_replay episode %d: mse %s", episode_index, record["mse"])
 
     def summary(self) -> dict:
-        """Header, every rollout, and the mean over rollouts (each episode weighs the same, as in eval_info)."""
+        """Header, every rollout, and the mean over rollouts (each episode weighs the same, as in
+        eval_info)."""
         keys = list(self.rollouts[0]["mse"]) if self.rollouts else []
         aggregated = {"n_rollouts": len(self.rollouts)}
         for name in ("mse", "l1"):
@@ -137,13 +140,17 @@ class DatasetReplayEnv(gym.Env):
         self._max_episode_steps = int(episode["length"])
         self._task = episode["tasks"][0]
         self._state_shapes = {key: tuple(meta.features[key]["shape"]) for key in self._states}
-        spaces = {raw: gym.spaces.Box(-np.inf, np.inf, self._state_shapes[key], np.float32)
-                  for key, raw in self._states.items()}
+        spaces = {
+            raw: gym.spaces.Box(-np.inf, np.inf, self._state_shapes[key], np.float32)
+            for key, raw in self._states.items()
+        }
         if self._cameras:
-            spaces["pixels"] = gym.spaces.Dict({
-                name: gym.spaces.Box(0, 255, _hwc_shape(meta.features[key]), np.uint8)
-                for key, name in self._cameras.items()
-            })
+            spaces["pixels"] = gym.spaces.Dict(
+                {
+                    name: gym.spaces.Box(0, 255, _hwc_shape(meta.features[key]), np.uint8)
+                    for key, name in self._cameras.items()
+                }
+            )
         self.observation_space = gym.spaces.Dict(spaces)
         self._action_dim = int(meta.features[ACTION]["shape"][0])
         self.action_space = gym.spaces.Box(-np.inf, np.inf, (self._action_dim,), np.float32)
@@ -163,7 +170,9 @@ class DatasetReplayEnv(gym.Env):
     def _open(self) -> None:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-        self._dataset = LeRobotDataset(self.repo_id, root=self.root, episodes=[self.episode_index], return_uint8=True)
+        self._dataset = LeRobotDataset(
+            self.repo_id, root=self.root, episodes=[self.episode_index], return_uint8=True
+        )
         actions = self._dataset.hf_dataset.with_format("numpy")[ACTION]
         self._actions = np.asarray(actions, dtype=np.float64).reshape(-1, self._action_dim)
         if len(self._actions) != self._max_episode_steps:
@@ -175,9 +184,13 @@ class DatasetReplayEnv(gym.Env):
     def _observation(self, t: int) -> dict:
         item = self._dataset[t]
         if int(item["frame_index"]) != t:
-            raise RuntimeError(f"Frame {t} of episode {self.episode_index} came back as frame {item['frame_index']}.")
-        obs = {raw: item[key].numpy().astype(np.float32).reshape(self._state_shapes[key])
-               for key, raw in self._states.items()}
+            raise RuntimeError(
+                f"Frame {t} of episode {self.episode_index} came back as frame {item['frame_index']}."
+            )
+        obs = {
+            raw: item[key].numpy().astype(np.float32).reshape(self._state_shapes[key])
+            for key, raw in self._states.items()
+        }
         if self._cameras:
             obs["pixels"] = {name: self._to_hwc_uint8(item[key]) for key, name in self._cameras.items()}
         self._task = item["task"]
@@ -185,7 +198,9 @@ class DatasetReplayEnv(gym.Env):
 
     @staticmethod
     def _to_hwc_uint8(image) -> np.ndarray:
-        if image.is_floating_point():  # images stored in parquet decode to float [0, 1] even with return_uint8
+        if (
+            image.is_floating_point()
+        ):  # images stored in parquet decode to float [0, 1] even with return_uint8
             image = (image * 255).round().clamp(0, 255).to(torch.uint8)
         return image.permute(1, 2, 0).contiguous().numpy()
 
@@ -202,7 +217,8 @@ class DatasetReplayEnv(gym.Env):
         action = np.asarray(action, dtype=np.float64).reshape(-1)
         if action.shape[0] != self._action_dim:
             raise ValueError(
-                f"The policy returned {action.shape[0]} action dims; the dataset's 'action' has {self._action_dim}."
+                f"The policy returned {action.shape[0]} action dims; "
+                f"the dataset's 'action' has {self._action_dim}."
             )
         err = action - self._actions[self._t]
         self._sq_err.append(err**2)
@@ -240,15 +256,19 @@ class DatasetReplayEnvConfig(EnvConfig):
 
     def __post_init__(self):
         if self.repo_id is None and self.root is None:
-            raise ValueError("dataset_replay needs the dataset: pass --env.root=DIR (and/or --env.repo_id=ID).")
+            raise ValueError(
+                "dataset_replay needs the dataset: pass --env.root=DIR (and/or --env.repo_id=ID)."
+            )
         if self.repo_id is None:
             self.repo_id = f"local/{Path(self.root).name}"
         meta = self._meta()
         if ACTION not in meta.features:
             per_key = sorted(k for k in meta.features if k.startswith(ACTION + "."))
             raise ValueError(
-                f"Dataset {self.repo_id} has no '{ACTION}' feature (per-key actions: {per_key}). Merge them first: "
-                "python -m lerobot_policy_simvla.keys --src ... --dst ... --state-keys ... --action-keys ..."
+                f"Dataset {self.repo_id} has no '{ACTION}' feature (per-key actions: {per_key}). "
+                "Merge them first: "
+                "simvla-merge-keys --src ... --dst ... "
+                "--state-keys ... --action-keys ..."
             )
         if not self.episodes:
             raise ValueError(
@@ -264,7 +284,9 @@ class DatasetReplayEnvConfig(EnvConfig):
         self.features_map = {ACTION: ACTION}
         rename = self._camera_rename = camera_rename_map(cameras)
         for key, name in cameras.items():
-            self.features[f"pixels/{name}"] = PolicyFeature(FeatureType.VISUAL, _hwc_shape(meta.features[key]))
+            self.features[f"pixels/{name}"] = PolicyFeature(
+                FeatureType.VISUAL, _hwc_shape(meta.features[key])
+            )
             self.features_map[f"pixels/{name}"] = rename.get(f"{OBS_IMAGES}.{name}", f"{OBS_IMAGES}.{name}")
         for key, raw in states.items():
             kind = FeatureType.ENV if key == OBS_ENV_STATE else FeatureType.STATE
@@ -288,21 +310,29 @@ class DatasetReplayEnvConfig(EnvConfig):
         )
         return None
 
-    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+    def create_envs(
+        self, n_envs: int, use_async_envs: bool = False
+    ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
         """One task per episode. Always synchronous: replay does no simulation, and every sub-env must
         report into the same in-process `ReplayReport`."""
         meta = self._meta()
-        layout = load_layout(meta.root)
+        layout = read_layouts(meta.root)
         action_dim = self.features[ACTION].shape[0]
         entry = layout[ACTION] if layout else [(ACTION, action_dim)]
         if sum(dim for _, dim in entry) != action_dim:
-            raise ValueError(f"meta/simvla_key_layout.json covers {entry}, but 'action' has {action_dim} dims.")
+            raise ValueError(
+                f"meta/simvla_key_layout.json covers {entry}, but 'action' has {action_dim} dims."
+            )
         report = ReplayReport(self._metrics_file(), entry, self.repo_id, str(meta.root))
 
         def make(ep: int):
             return lambda: DatasetReplayEnv(meta, ep, report)
 
-        return {self.type: {ep: gym.vector.SyncVectorEnv([make(ep) for _ in range(n_envs)]) for ep in self.episodes}}
+        return {
+            self.type: {
+                ep: gym.vector.SyncVectorEnv([make(ep) for _ in range(n_envs)]) for ep in self.episodes
+            }
+        }
 
     def get_env_processors(self):
         """Renames cameras that are not `observation.images.*` back to their dataset keys."""

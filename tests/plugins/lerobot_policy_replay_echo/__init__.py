@@ -1,6 +1,7 @@
 """Test-only policy `replay_echo`: replays a dataset's recorded actions, or zeros.
 
-Load it in lerobot-eval with PYTHONPATH=tests/plugins --policy.discover_packages_path=lerobot_policy_replay_echo.
+Load it in lerobot-eval with PYTHONPATH=tests/plugins
+--policy.discover_packages_path=lerobot_policy_replay_echo.
 """
 
 from .configuration_replay_echo import ReplayEchoConfig

@@ -22,9 +22,13 @@ class ReplayEchoPolicy(PreTrainedPolicy):
         self.anchor = torch.nn.Parameter(torch.zeros(1))  # save/load needs a non-empty state dict
         self.states = self.actions = None
         if config.mode == "recorded":
-            tables = [pq.read_table(p, columns=["observation.state", "action"])
-                      for p in sorted(Path(config.dataset_root, "data").rglob("*.parquet"))]
-            self.states = torch.from_numpy(np.concatenate([_stack(t.column("observation.state")) for t in tables]))
+            tables = [
+                pq.read_table(p, columns=["observation.state", "action"])
+                for p in sorted(Path(config.dataset_root, "data").rglob("*.parquet"))
+            ]
+            self.states = torch.from_numpy(
+                np.concatenate([_stack(t.column("observation.state")) for t in tables])
+            )
             self.actions = torch.from_numpy(np.concatenate([_stack(t.column("action")) for t in tables]))
 
     def get_optim_params(self):
@@ -49,5 +53,7 @@ class ReplayEchoPolicy(PreTrainedPolicy):
             return torch.zeros(state.shape[0], action_dim)
         dist, idx = (state[:, None, :] - self.states[None]).abs().amax(dim=-1).min(dim=1)
         if dist.max() > 1e-5:
-            raise RuntimeError(f"replay_echo: served state is not a dataset frame (distance {dist.max():.3g})")
+            raise RuntimeError(
+                f"replay_echo: served state is not a dataset frame (distance {dist.max():.3g})"
+            )
         return self.actions[idx]

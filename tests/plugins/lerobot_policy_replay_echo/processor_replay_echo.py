@@ -8,7 +8,8 @@ from lerobot.processor.converters import policy_action_to_transition, transition
 
 
 def make_replay_echo_pre_post_processors(config, dataset_stats=None):
-    """No normalization: the echo works in the dataset's units. Rename/device steps are required by lerobot-eval."""
+    """No normalization: the echo works in the dataset's units. Rename/device steps are required by
+    lerobot-eval."""
     pre = PolicyProcessorPipeline(
         steps=[
             RenameObservationsProcessorStep(rename_map={}),

@@ -3,7 +3,6 @@
 from pathlib import Path
 
 import torch
-
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_pre_post_processors

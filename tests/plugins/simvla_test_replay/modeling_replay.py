@@ -1,8 +1,6 @@
 import json
 
 import torch
-from torch import nn
-
 from lerobot.policies.pretrained import PreTrainedPolicy
 
 from .configuration_replay import ReplayConfig
@@ -17,8 +15,12 @@ class ReplayPolicy(PreTrainedPolicy):
         config.validate_features()
         action_dim = config.output_features["action"].shape[0]
         if actions is not None and tuple(actions.shape) != (config.n_steps, action_dim):
-            raise ValueError(f"actions must have shape {(config.n_steps, action_dim)}, got {tuple(actions.shape)}")
-        self.register_buffer("actions", torch.zeros(config.n_steps, action_dim) if actions is None else actions.float())
+            raise ValueError(
+                f"actions must have shape {(config.n_steps, action_dim)}, got {tuple(actions.shape)}"
+            )
+        self.register_buffer(
+            "actions", torch.zeros(config.n_steps, action_dim) if actions is None else actions.float()
+        )
         self._step = 0
 
     def reset(self):

@@ -6,10 +6,10 @@ body part (e.g. Galaxea's `action.left_arm`, `action.left_gripper`, ...) cannot 
 directly. `merge_dataset` rewrites such a dataset so that an ordered list of keys becomes one
 `observation.state` column and another becomes one `action` column. Statistics are per
 dimension, so the merged stats are the per-key stats concatenated: per-key normalization is
-preserved exactly. The key layout is saved in `meta/simvla_key_layout.json` so predictions can
-be split back per key with `split`.
+preserved exactly. The key layout is saved in `meta/simvla_key_layout.json` (see
+`lerobot_policy_simvla.action_layout`) so predictions can be split back per key.
 
-CLI: python -m lerobot_policy_simvla.keys --src DIR --dst DIR --state-keys a,b --action-keys c,d
+CLI: simvla-merge-keys --src DIR --dst DIR --state-keys a,b --action-keys c,d
 """
 
 import argparse
@@ -23,29 +23,19 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-LAYOUT_PATH = "meta/simvla_key_layout.json"
+from ..action_layout import LAYOUT_FILE, Layout
+
 STATE = "observation.state"
 ACTION = "action"
 FLOAT_DTYPES = ("float16", "float32", "float64")
 
 # Paths the merge writes itself; the rest is carried over unchanged.
-_REWRITTEN = ("data", "meta/info.json", "meta/stats.json", "meta/episodes", LAYOUT_PATH)
+_REWRITTEN = ("data", "meta/info.json", "meta/stats.json", "meta/episodes", LAYOUT_FILE)
 # Media folders carried over as hard links (large; lerobot never writes into an existing video file).
 _LINKED = ("videos", "images")
 
-LayoutEntry = list[tuple[str, int]]
 
-
-def load_layout(root: str | Path) -> dict[str, LayoutEntry] | None:
-    """The key layout written by `merge_dataset`, or None for a dataset it did not write."""
-    path = Path(root) / LAYOUT_PATH
-    if not path.exists():
-        return None
-    raw = json.loads(path.read_text())
-    return {target: [(key, int(dim)) for key, dim in entry] for target, entry in raw.items()}
-
-
-def _layout_json(layout: dict[str, LayoutEntry]) -> str:
+def _layout_json(layout: dict[str, Layout]) -> str:
     """{"observation.state": [[key, dim], ...], "action": [...]}, one [key, dim] per line."""
     groups = []
     for target, entry in layout.items():
@@ -54,32 +44,16 @@ def _layout_json(layout: dict[str, LayoutEntry]) -> str:
     return "{\n" + ",\n".join(groups) + "\n}\n"
 
 
-def _check_width(width: int, entry: LayoutEntry, what: str) -> None:
-    expected = sum(dim for _, dim in entry)
-    if width != expected:
-        raise ValueError(
-            f"{what} has last dimension {width}, but the layout {[k for k, _ in entry]} needs {expected}."
-        )
-
-
-def split(tensor, entry: LayoutEntry) -> dict:
-    """Split a (..., D) tensor or array into {key: (..., dim)} views along the last axis."""
-    _check_width(tensor.shape[-1], entry, "The tensor to split")
-    parts, start = {}, 0
-    for key, dim in entry:
-        parts[key] = tensor[..., start : start + dim]
-        start += dim
-    return parts
-
-
-def merge(parts: Mapping, entry: LayoutEntry):
-    """Concatenate {key: (..., dim)} along the last axis in layout order; inverse of `split`."""
+def merge(parts: Mapping, entry: Layout):
+    """Concatenate {key: (..., dim)} along the last axis in layout order; inverse of `action_layout.split`."""
     missing = [key for key, _ in entry if key not in parts]
     if missing:
         raise ValueError(f"Cannot merge: keys {missing} are missing; got {sorted(parts)}.")
     for key, dim in entry:
         if parts[key].shape[-1] != dim:
-            raise ValueError(f"Cannot merge: '{key}' has last dimension {parts[key].shape[-1]}, layout says {dim}.")
+            raise ValueError(
+                f"Cannot merge: '{key}' has last dimension {parts[key].shape[-1]}, layout says {dim}."
+            )
     values = [parts[key] for key, _ in entry]
     if isinstance(values[0], np.ndarray):
         return np.concatenate(values, axis=-1)
@@ -98,9 +72,7 @@ def _short_name(key: str) -> str:
 
 def _resolve_groups(features: dict, state_keys: Sequence[str], action_keys: Sequence[str]) -> dict:
     """Validate the configured keys against the dataset features; return {target: [(key, dim)]}."""
-    vectors = sorted(
-        k for k, ft in features.items() if ft["dtype"] in FLOAT_DTYPES and len(ft["shape"]) == 1
-    )
+    vectors = sorted(k for k, ft in features.items() if ft["dtype"] in FLOAT_DTYPES and len(ft["shape"]) == 1)
     groups = {STATE: list(state_keys), ACTION: list(action_keys)}
     all_keys = [k for keys in groups.values() for k in keys]
     duplicates = sorted({k for k in all_keys if all_keys.count(k) > 1})
@@ -165,7 +137,9 @@ def _concat_stat_dicts(per_key: list[dict], keys: list[str]) -> dict:
     stat_names = list(per_key[0])
     for key, stats in zip(keys, per_key, strict=True):
         if set(stats) != set(stat_names):
-            raise ValueError(f"Stats of '{key}' have {sorted(stats)}, but '{keys[0]}' has {sorted(stat_names)}.")
+            raise ValueError(
+                f"Stats of '{key}' have {sorted(stats)}, but '{keys[0]}' has {sorted(stat_names)}."
+            )
     merged = {}
     for name in stat_names:
         values = [np.asarray(stats[name]) for stats in per_key]
@@ -234,7 +208,9 @@ def _merge_episode_files(src: Path, dst: Path, layout: dict) -> None:
                 per_episode = [
                     _concat_stat_dicts([{stat: v} for v in row], keys)[stat].tolist() for row in rows
                 ]
-                new_columns[f"stats/{target}/{stat}"] = pa.array(per_episode, type=table.schema.field(cols[0]).type)
+                new_columns[f"stats/{target}/{stat}"] = pa.array(
+                    per_episode, type=table.schema.field(cols[0]).type
+                )
             drop = [n for n in names if any(n.startswith(f"stats/{key}/") for key in keys)]
             table = table.drop_columns(drop)
             for name, column in new_columns.items():
@@ -311,21 +287,29 @@ def merge_dataset(
     _merge_data_files(src, dst, layout, features)
     _merge_episode_files(src, dst, layout)
     write_stats(_merged_stats(stats, layout), dst)
-    (dst / "meta/info.json").write_text(json.dumps({**info, "features": features}, indent=4, ensure_ascii=False))
-    (dst / LAYOUT_PATH).write_text(_layout_json(layout))
+    (dst / "meta/info.json").write_text(
+        json.dumps({**info, "features": features}, indent=4, ensure_ascii=False)
+    )
+    (dst / LAYOUT_FILE).write_text(_layout_json(layout))
     return LeRobotDatasetMetadata(repo_id or f"local/{dst.name}", root=dst)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         prog="simvla-merge-keys",
-        description="Merge per-key state/action features of a LeRobot v3 dataset into observation.state/action.",
+        description=(
+            "Merge per-key state/action features of a LeRobot v3 dataset into observation.state/action."
+        ),
     )
     parser.add_argument("--src", required=True, help="root of the source dataset")
     parser.add_argument("--dst", required=True, help="root of the merged dataset (must not exist)")
-    parser.add_argument("--state-keys", required=True, help="comma-separated keys, in order, for observation.state")
+    parser.add_argument(
+        "--state-keys", required=True, help="comma-separated keys, in order, for observation.state"
+    )
     parser.add_argument("--action-keys", required=True, help="comma-separated keys, in order, for action")
-    parser.add_argument("--repo-id", default=None, help="repo id used to load the result (default local/<dst name>)")
+    parser.add_argument(
+        "--repo-id", default=None, help="repo id used to load the result (default local/<dst name>)"
+    )
     args = parser.parse_args(argv)
 
     def keys(text: str) -> list[str]:

@@ -5,7 +5,7 @@ takes, so the stored frames are exactly what a policy sees at eval time: images 
 `LiberoProcessorStep`, the 8-d `observation.state` and LeRobot's task string. Failed episodes are
 dropped, so every stored episode is a success.
 
-    python -m lerobot_policy_simvla.libero.record --root DIR --episodes 3
+    python -m lerobot_policy_simvla.dataset_tools.libero.record --root DIR --episodes 3
 """
 
 from __future__ import annotations
@@ -34,14 +34,27 @@ class EpisodeResult:
 
 
 def dataset_features(height: int, width: int, video: bool = True) -> dict:
-    image = {"dtype": "video" if video else "image", "shape": (height, width, 3), "names": ["height", "width", "channels"]}
+    image = {
+        "dtype": "video" if video else "image",
+        "shape": (height, width, 3),
+        "names": ["height", "width", "channels"],
+    }
     return {
         IMAGE_KEYS[0]: image,
         IMAGE_KEYS[1]: dict(image),
         "observation.state": {
             "dtype": "float32",
             "shape": (8,),
-            "names": ["eef_x", "eef_y", "eef_z", "eef_ax", "eef_ay", "eef_az", "gripper_left", "gripper_right"],
+            "names": [
+                "eef_x",
+                "eef_y",
+                "eef_z",
+                "eef_ax",
+                "eef_ay",
+                "eef_az",
+                "gripper_left",
+                "gripper_right",
+            ],
         },
         "action": {
             "dtype": "float32",
@@ -72,7 +85,9 @@ def record_demos(
     """
     root = Path(root)
     if root.exists():
-        raise FileExistsError(f"{root} already exists: pass a new --root (LeRobotDataset.create needs a new folder)")
+        raise FileExistsError(
+            f"{root} already exists: pass a new --root (LeRobotDataset.create needs a new folder)"
+        )
     prepare_offline_libero()
     # Imported here: these pull in torch, LIBERO and MuJoCo, and need the set-up above first.
     import torch
@@ -89,7 +104,11 @@ def record_demos(
     gym_env = env.envs[0].unwrapped
     task = gym_env.task_description
     dataset = LeRobotDataset.create(
-        repo_id=repo_id, fps=cfg.fps, features=dataset_features(height, width, video), root=root, robot_type="panda"
+        repo_id=repo_id,
+        fps=cfg.fps,
+        features=dataset_features(height, width, video),
+        root=root,
+        robot_type="panda",
     )
     max_steps = gym_env._max_episode_steps
     gym_env.init_state_id = first_init_state
@@ -98,7 +117,9 @@ def record_demos(
         batch = preprocess_observation(obs)
         batch["task"] = [task]
         batch = env_preprocessor(batch)
-        frame = {key: (batch[key][0].permute(1, 2, 0) * 255).round().to(torch.uint8).numpy() for key in IMAGE_KEYS}
+        frame = {
+            key: (batch[key][0].permute(1, 2, 0) * 255).round().to(torch.uint8).numpy() for key in IMAGE_KEYS
+        }
         frame["observation.state"] = batch["observation.state"][0].numpy().astype(np.float32)
         frame["task"] = task
         return frame
@@ -129,8 +150,10 @@ def record_demos(
             kept = sum(r.success for r in results)
             r = results[-1]
             print(
-                f"[record] attempt {r.attempt} (init state {r.init_state}): {'success' if success else 'FAILED'} "
-                f"in {r.frames} steps, {r.seconds:.1f}s, expert phase '{expert.phase}' -> {kept}/{episodes} kept",
+                f"[record] attempt {r.attempt} (init state {r.init_state}): "
+                f"{'success' if success else 'FAILED'} "
+                f"in {r.frames} steps, {r.seconds:.1f}s, expert phase '{expert.phase}' "
+                f"-> {kept}/{episodes} kept",
                 flush=True,
             )
             failures = len(results) - kept
@@ -154,15 +177,25 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repo-id", default=DEFAULT_REPO_ID, help="dataset repo_id stored in its metadata")
     parser.add_argument("--max-failures", type=int, default=2, help="give up after more failed attempts")
     parser.add_argument("--images", action="store_true", help="store PNG frames instead of AV1 video")
-    parser.add_argument("--first-init-state", type=int, default=0, help="LIBERO init state of the first attempt")
+    parser.add_argument(
+        "--first-init-state", type=int, default=0, help="LIBERO init state of the first attempt"
+    )
     args = parser.parse_args(argv)
     start = time.monotonic()
     results = record_demos(
-        args.root, args.episodes, height=args.height, width=args.width,
-        repo_id=args.repo_id, max_failures=args.max_failures, video=not args.images,
+        args.root,
+        args.episodes,
+        height=args.height,
+        width=args.width,
+        repo_id=args.repo_id,
+        max_failures=args.max_failures,
+        video=not args.images,
         first_init_state=args.first_init_state,
     )
-    print(f"[record] {sum(r.success for r in results)} episodes in {args.root} ({time.monotonic() - start:.0f}s total)")
+    print(
+        f"[record] {sum(r.success for r in results)} episodes in {args.root} "
+        f"({time.monotonic() - start:.0f}s total)"
+    )
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Speed / compute / memory benchmark: SimVLA against LeRobot's SmolVLA and X-VLA, at real size.
 
-    python -m lerobot_policy_simvla.bench [--device cpu|cuda] [--repeats N] [--quick] [--json out.json]
+    python benchmarks/bench.py [--device cpu|cuda] [--repeats N] [--quick] [--json out.json]
 
 Every model is built offline with random weights at its real size (weights do not change the
 timings): SimVLA on SmolVLM-500M (Idefics3: SigLIP-B/16 + SmolLM2-360M) with the small and the
@@ -30,10 +30,10 @@ import sys
 
 if __name__ == "__main__" and os.environ.get("OMP_WAIT_POLICY") != "PASSIVE":
     # A spinning OpenMP runtime stalls every op 10-20x on a shared 2-core machine. libgomp reads the
-    # variable when torch loads it, and `python -m` has already imported the package (and torch).
+    # variable when torch loads it, so re-exec if something imported torch before this line.
     os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
     if "torch" in sys.modules:
-        os.execv(sys.executable, [sys.executable, "-m", "lerobot_policy_simvla.bench", *sys.argv[1:]])
+        os.execv(sys.executable, [sys.executable, __file__, *sys.argv[1:]])
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
@@ -69,7 +69,10 @@ SIMVLA_VARIANTS = {
 CUDA_ONLY = {lb for lb, overrides in SIMVLA_VARIANTS.items() if overrides.get("cuda_graph")}
 BASELINES = ("SmolVLA", "X-VLA")
 # Training-memory options (`--memory-options`), each a set of SimVLA config overrides; same math.
-MEMORY_OPTIONS = {"checkpointing": dict(gradient_checkpointing=True), "fused AdamW": dict(optimizer_fused=True)}
+MEMORY_OPTIONS = {
+    "checkpointing": dict(gradient_checkpointing=True),
+    "fused AdamW": dict(optimizer_fused=True),
+}
 PAPER_DEFAULT = "SimVLA-L"  # the config's defaults: large head (T6)
 
 
@@ -95,13 +98,23 @@ def _vit_layer(n, d, ff):  # SigLIP: q, k, v, o + 2-layer MLP
 
 def _llama_layer(n, d, heads, kv_heads, head_dim, ff):  # GQA attention + gated (SwiGLU) MLP
     q, kv = heads * head_dim, kv_heads * head_dim
-    return (_linear(n, d, q) + 2 * _linear(n, d, kv) + _linear(n, q, d) + 3 * _linear(n, d, ff)
-            + _attention(n, n, q))
+    return (
+        _linear(n, d, q)
+        + 2 * _linear(n, d, kv)
+        + _linear(n, q, d)
+        + 3 * _linear(n, d, ff)
+        + _attention(n, n, q)
+    )
 
 
 def _head_block(n_q, n_k, d, mlp):  # SimVLA Block: fused qkv, proj, 2-layer MLP; queries n_q, keys n_k
-    return _linear(n_q, d, 3 * d) + _linear(n_q, d, d) + _linear(n_q, d, mlp) + _linear(n_q, mlp, d) + \
-        _attention(n_q, n_k, d)
+    return (
+        _linear(n_q, d, 3 * d)
+        + _linear(n_q, d, d)
+        + _linear(n_q, d, mlp)
+        + _linear(n_q, mlp, d)
+        + _attention(n_q, n_k, d)
+    )
 
 
 def simvla_flops(cfg, vlm_config, n_views: int) -> dict[str, float]:
@@ -118,14 +131,17 @@ def simvla_flops(cfg, vlm_config, n_views: int) -> dict[str, float]:
     p, r = v.patch_size, vlm_config.scale_factor
     n_patch = (cfg.image_size // p) ** 2
     n_view_tokens = n_patch // r**2
-    vision = n_views * (_linear(n_patch, 3 * p * p, v.hidden_size)  # patch-embedding conv
-                        + v.num_hidden_layers * _vit_layer(n_patch, v.hidden_size, v.intermediate_size))
+    vision = n_views * (
+        _linear(n_patch, 3 * p * p, v.hidden_size)  # patch-embedding conv
+        + v.num_hidden_layers * _vit_layer(n_patch, v.hidden_size, v.intermediate_size)
+    )
     connector = n_views * _linear(n_view_tokens, v.hidden_size * r * r, t.hidden_size)
     n_ctx = n_views * n_view_tokens + cfg.tokenizer_max_length
     head_dim = getattr(t, "head_dim", None) or t.hidden_size // t.num_attention_heads
-    lm = t.num_hidden_layers * _llama_layer(n_ctx, t.hidden_size, t.num_attention_heads, t.num_key_value_heads,
-                                            head_dim, t.intermediate_size)
-    d, h, depth = cfg.hidden_size, cfg.chunk_size, cfg.depth
+    lm = t.num_hidden_layers * _llama_layer(
+        n_ctx, t.hidden_size, t.num_attention_heads, t.num_key_value_heads, head_dim, t.intermediate_size
+    )
+    d, h, depth = cfg.head_hidden_size, cfg.chunk_size, cfg.head_depth
     mlp = int(d * cfg.head_mlp_ratio)
     context_proj = _linear(n_ctx, t.hidden_size, d)
     io = _linear(h, cfg.action_dim + cfg.state_dim + cfg.head_time_dim, d) + _linear(h, d, cfg.action_dim)
@@ -134,8 +150,14 @@ def simvla_flops(cfg, vlm_config, n_views: int) -> dict[str, float]:
     else:
         prefix = depth * _head_block(n_ctx, n_ctx, d, mlp)
         step = depth * _head_block(h, h + n_ctx, d, mlp) + io
-    parts = {"vision": vision, "connector": connector, "lm": lm, "head_context": context_proj + prefix,
-             "head_per_step": step, "head_all_steps": cfg.num_inference_steps * step}
+    parts = {
+        "vision": vision,
+        "connector": connector,
+        "lm": lm,
+        "head_context": context_proj + prefix,
+        "head_per_step": step,
+        "head_all_steps": cfg.num_inference_steps * step,
+    }
     parts["total"] = vision + connector + lm + parts["head_context"] + parts["head_all_steps"]
     parts["lm_tokens"], parts["head_tokens"] = n_ctx, h + n_ctx
     return parts
@@ -159,29 +181,60 @@ def build_assets(root: Path) -> dict[str, Path]:
     from transformers import SmolVLMConfig, SmolVLMImageProcessor, SmolVLMProcessor, SmolVLMVideoProcessor
     from transformers.models.smolvlm.processing_smolvlm import DEFAULT_CHAT_TEMPLATE
 
-    from . import offline_vlm as ov
+    from lerobot_policy_simvla.tools import offline_vlm as ov
 
     image_tokens = ["<global-img>", "<fake_token_around_image>", "<image>", "<end_of_utterance>"]
     smol_tok = ov.byte_tokenizer(
-        ["<|endoftext|>", "<|im_start|>", "<|im_end|>"], image_tokens, bos_token="<|im_start|>",
-        eos_token="<end_of_utterance>", pad_token="<|im_end|>", unk_token="<|endoftext|>",
-        extra_special_tokens={"global_image_token": "<global-img>", "fake_image_token": "<fake_token_around_image>",
-                              "image_token": "<image>", "end_of_utterance_token": "<end_of_utterance>"})
+        ["<|endoftext|>", "<|im_start|>", "<|im_end|>"],
+        image_tokens,
+        bos_token="<|im_start|>",
+        eos_token="<end_of_utterance>",
+        pad_token="<|im_end|>",
+        unk_token="<|endoftext|>",
+        extra_special_tokens={
+            "global_image_token": "<global-img>",
+            "fake_image_token": "<fake_token_around_image>",
+            "image_token": "<image>",
+            "end_of_utterance_token": "<end_of_utterance>",
+        },
+    )
     image_id = smol_tok.convert_tokens_to_ids("<image>")
-    dirs = {"simvla_vlm": root / "smolvlm_500m", "smolvla_vlm": root / "smolvlm2_500m", "xvla_tok": root / "bart_tok"}
+    dirs = {
+        "simvla_vlm": root / "smolvlm_500m",
+        "smolvla_vlm": root / "smolvlm2_500m",
+        "xvla_tok": root / "bart_tok",
+    }
     # SimVLA's default backbone, SmolVLM-500M-Instruct (Idefics3).
     ov.smolvlm_500m_config().save_pretrained(dirs["simvla_vlm"])
     smol_tok.save_pretrained(dirs["simvla_vlm"])
     # SmolVLA's default backbone, SmolVLM2-500M-Video-Instruct: the same architecture as model_type smolvlm.
     # SmolVLA reads config + processor from vlm_model_name even with load_vlm_weights=False.
-    SmolVLMConfig(text_config=dict(ov.SMOLVLM_500M_TEXT), vision_config=dict(ov.SMOLVLM_500M_VISION), scale_factor=4,
-                  image_token_id=image_id, tie_word_embeddings=False, pad_token_id=2).save_pretrained(dirs["smolvla_vlm"])
-    image_processor = SmolVLMImageProcessor(do_image_splitting=False, size={"longest_edge": 512},
-                                            max_image_size={"longest_edge": 512})
-    SmolVLMProcessor(image_processor=image_processor, tokenizer=smol_tok, video_processor=SmolVLMVideoProcessor(),
-                     image_seq_len=64, chat_template=DEFAULT_CHAT_TEMPLATE).save_pretrained(dirs["smolvla_vlm"])
-    ov.byte_tokenizer(["<s>", "<pad>", "</s>", "<unk>"], ["<image>"], bos_token="<s>", eos_token="</s>",
-                      pad_token="<pad>", unk_token="<unk>").save_pretrained(dirs["xvla_tok"])
+    SmolVLMConfig(
+        text_config=dict(ov.SMOLVLM_500M_TEXT),
+        vision_config=dict(ov.SMOLVLM_500M_VISION),
+        scale_factor=4,
+        image_token_id=image_id,
+        tie_word_embeddings=False,
+        pad_token_id=2,
+    ).save_pretrained(dirs["smolvla_vlm"])
+    image_processor = SmolVLMImageProcessor(
+        do_image_splitting=False, size={"longest_edge": 512}, max_image_size={"longest_edge": 512}
+    )
+    SmolVLMProcessor(
+        image_processor=image_processor,
+        tokenizer=smol_tok,
+        video_processor=SmolVLMVideoProcessor(),
+        image_seq_len=64,
+        chat_template=DEFAULT_CHAT_TEMPLATE,
+    ).save_pretrained(dirs["smolvla_vlm"])
+    ov.byte_tokenizer(
+        ["<s>", "<pad>", "</s>", "<unk>"],
+        ["<image>"],
+        bos_token="<s>",
+        eos_token="</s>",
+        pad_token="<pad>",
+        unk_token="<unk>",
+    ).save_pretrained(dirs["xvla_tok"])
     return dirs
 
 
@@ -195,24 +248,39 @@ def _features():
 
 def _dummy_stats():
     def vec(d):
-        return {"mean": torch.zeros(d), "std": torch.ones(d), "min": -torch.ones(d), "max": torch.ones(d),
-                "q01": -torch.ones(d), "q99": torch.ones(d), "q10": -torch.ones(d), "q90": torch.ones(d)}
+        return {
+            "mean": torch.zeros(d),
+            "std": torch.ones(d),
+            "min": -torch.ones(d),
+            "max": torch.ones(d),
+            "q01": -torch.ones(d),
+            "q99": torch.ones(d),
+            "q10": -torch.ones(d),
+            "q90": torch.ones(d),
+        }
 
     stats = {"observation.state": vec(STATE_DIM), "action": vec(ACTION_DIM)}
     for k in CAMERAS:
-        stats[k] = {"mean": torch.full((3, 1, 1), 0.5), "std": torch.full((3, 1, 1), 0.25),
-                    "min": torch.zeros(3, 1, 1), "max": torch.ones(3, 1, 1)}
+        stats[k] = {
+            "mean": torch.full((3, 1, 1), 0.5),
+            "std": torch.full((3, 1, 1), 0.25),
+            "min": torch.zeros(3, 1, 1),
+            "max": torch.ones(3, 1, 1),
+        }
     return stats
 
 
 def raw_observation(batch: int, chunk: int | None = None, seed: int = 0) -> dict:
-    """What the policy preprocessor receives: float images in [0, 1], state, task; plus actions for training."""
+    """What the policy preprocessor receives: float images in [0, 1], state, task; plus actions for
+    training."""
     g = torch.Generator().manual_seed(seed)
     obs = {k: torch.rand(batch, 3, IMAGE_SIZE, IMAGE_SIZE, generator=g) for k in CAMERAS}
     obs["observation.state"] = torch.randn(batch, STATE_DIM, generator=g)
     obs["task"] = [TASK] * batch
     if chunk is not None:
-        obs["action"] = torch.rand(batch, chunk, ACTION_DIM, generator=g)  # in [0, 1]: valid for X-VLA's BCE dims
+        obs["action"] = torch.rand(
+            batch, chunk, ACTION_DIM, generator=g
+        )  # in [0, 1]: valid for X-VLA's BCE dims
         obs["action_is_pad"] = torch.zeros(batch, chunk, dtype=torch.bool)
     return obs
 
@@ -220,26 +288,6 @@ def raw_observation(batch: int, chunk: int | None = None, seed: int = 0) -> dict
 # ====================================================================================================
 # Building the policies
 # ====================================================================================================
-@contextlib.contextmanager
-def shared_vlm():
-    """Inside: every SimVLA built gets the same VLM module (one 460 M-parameter copy, built once)."""
-    from . import modeling_simvla
-
-    original, cache = modeling_simvla.load_backbone, {}
-
-    def load_once(source, load_weights):
-        key = (str(source), load_weights)
-        if key not in cache:
-            cache[key] = original(source, load_weights)
-        return cache[key]
-
-    modeling_simvla.load_backbone = load_once
-    try:
-        yield
-    finally:
-        modeling_simvla.load_backbone = original
-
-
 def build_policy(label: str, device: str, assets: dict[str, Path], options=()):
     """(policy, preprocessor) for a row label, random weights, in eval mode on `device`; `options` are
     MEMORY_OPTIONS names (SimVLA only)."""
@@ -248,12 +296,16 @@ def build_policy(label: str, device: str, assets: dict[str, Path], options=()):
     inputs, outputs = _features()
     common = dict(device=device, input_features=inputs, output_features=outputs)
     if label in SIMVLA_VARIANTS:
-        from .configuration_simvla import SimVLAConfig
-        from .modeling_simvla import SimVLAPolicy
+        from lerobot_policy_simvla import SimVLAConfig, SimVLAPolicy
 
         overrides = {k: v for name in options for k, v in MEMORY_OPTIONS[name].items()}
-        cfg = SimVLAConfig(vlm_model_name=str(assets["simvla_vlm"]), load_vlm_weights=False, **common,
-                           **SIMVLA_VARIANTS[label], **overrides)
+        cfg = SimVLAConfig(
+            vlm_model_name=str(assets["simvla_vlm"]),
+            load_vlm_weights=False,
+            **common,
+            **SIMVLA_VARIANTS[label],
+            **overrides,
+        )
         policy = SimVLAPolicy(cfg)
     elif label == "SmolVLA":
         from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
@@ -265,10 +317,13 @@ def build_policy(label: str, device: str, assets: dict[str, Path], options=()):
         from lerobot.policies.xvla.configuration_xvla import XVLAConfig
         from lerobot.policies.xvla.modeling_xvla import XVLAPolicy
 
-        from .offline_vlm import florence2_config
+        from lerobot_policy_simvla.tools.offline_vlm import florence2_config
 
-        cfg = XVLAConfig(florence_config=florence2_config("large").to_dict(), tokenizer_name=str(assets["xvla_tok"]),
-                         **common)
+        cfg = XVLAConfig(
+            florence_config=florence2_config("large").to_dict(),
+            tokenizer_name=str(assets["xvla_tok"]),
+            **common,
+        )
         policy = XVLAPolicy(cfg)
     else:
         raise ValueError(label)
@@ -322,19 +377,31 @@ def run_inference(labels, device, assets, repeats, log) -> dict:
     rows = {}
     policies = {}
     raw = raw_observation(1)
-    with shared_vlm():
-        for label in labels:
-            t = time.perf_counter()
-            policy, pre = build_policy(label, device, assets)
-            batch = pre({k: (v.clone() if torch.is_tensor(v) else list(v)) for k, v in raw.items()})
-            policies[label] = (policy, batch)
-            cfg = policy.config
-            rows[label] = {
-                "params_total": n_params(policy), "params_trainable": n_params(policy, trainable_only=True),
-                "chunk_size": cfg.chunk_size, "n_action_steps": cfg.n_action_steps, "build_s": time.perf_counter() - t}
-            if label in SIMVLA_VARIANTS:
-                rows[label]["flop_model"] = simvla_flops(cfg, policy.vlm_config, len(CAMERAS))
-            log(f"built {label}: {rows[label]['params_total'] / 1e6:.1f} M params in {rows[label]['build_s']:.0f} s")
+    simvla_vlm = None  # one VLM copy for every SimVLA row: random weights do not change the timings
+    for label in labels:
+        t = time.perf_counter()
+        policy, pre = build_policy(label, device, assets)
+        if label in SIMVLA_VARIANTS:
+            if simvla_vlm is None:
+                simvla_vlm = policy.model.vlm
+            policy.model.vlm = simvla_vlm
+            gc.collect()
+        batch = pre({k: (v.clone() if torch.is_tensor(v) else list(v)) for k, v in raw.items()})
+        policies[label] = (policy, batch)
+        cfg = policy.config
+        rows[label] = {
+            "params_total": n_params(policy),
+            "params_trainable": n_params(policy, trainable_only=True),
+            "chunk_size": cfg.chunk_size,
+            "n_action_steps": cfg.n_action_steps,
+            "build_s": time.perf_counter() - t,
+        }
+        if label in SIMVLA_VARIANTS:
+            rows[label]["flop_model"] = simvla_flops(cfg, policy.vlm_config, len(CAMERAS))
+        log(
+            f"built {label}: {rows[label]['params_total'] / 1e6:.1f} M params "
+            f"in {rows[label]['build_s']:.0f} s"
+        )
 
     def chunk(label):
         policy, batch = policies[label]
@@ -366,10 +433,17 @@ def run_inference(labels, device, assets, repeats, log) -> dict:
         for r in range(repeats):  # interleaved: one chunk of every row per round
             for label in labels:
                 times[label].append(timed(label)[0])
-            log(f"{precision} round {r + 1}/{repeats}: " + ", ".join(f"{k} {v[-1]:.2f}s" for k, v in times.items()))
+            log(
+                f"{precision} round {r + 1}/{repeats}: "
+                + ", ".join(f"{k} {v[-1]:.2f}s" for k, v in times.items())
+            )
         for label in labels:
-            rows[label][precision] = {"median_s": statistics.median(times[label]), "min_s": min(times[label]),
-                                      "max_s": max(times[label]), "all_s": times[label]}
+            rows[label][precision] = {
+                "median_s": statistics.median(times[label]),
+                "min_s": min(times[label]),
+                "max_s": max(times[label]),
+                "all_s": times[label],
+            }
     policies.clear()
     gc.collect()
     return rows
@@ -394,7 +468,12 @@ def _available_gb():
 def train_worker(spec: dict) -> dict:
     """Runs in its own process: build, one warm-up step, `steps` timed steps; peak memory of this process."""
     device, out_path = spec["device"], Path(spec["out"])
-    res = {"label": spec["label"], "precision": spec["precision"], "options": spec["options"], "phase": "build"}
+    res = {
+        "label": spec["label"],
+        "precision": spec["precision"],
+        "options": spec["options"],
+        "phase": "build",
+    }
     if device == "cpu":  # abort ourselves rather than let the kernel's OOM killer pick a neighbour's process
         cap = min(spec["mem_cap_gb"], 0.9 * (_available_gb() + _rss_gb()))
         res["mem_cap_gb"] = cap
@@ -409,8 +488,9 @@ def train_worker(spec: dict) -> dict:
 
         threading.Thread(target=watch, daemon=True).start()
     torch.manual_seed(0)
-    policy, pre = build_policy(spec["label"], device, {k: Path(v) for k, v in spec["assets"].items()},
-                               spec["options"])
+    policy, pre = build_policy(
+        spec["label"], device, {k: Path(v) for k, v in spec["assets"].items()}, spec["options"]
+    )
     if spec["precision"] == "bf16" and spec["label"] == "X-VLA":  # X-VLA's own bf16: the whole model in bf16
         res["bf16_mode"] = set_bf16(spec["label"], policy)
     res["rss_after_build_gb"] = _rss_gb() if device == "cpu" else None
@@ -419,7 +499,9 @@ def train_worker(spec: dict) -> dict:
     preset = cfg.get_optimizer_preset()
     optimizer = preset.build(policy.get_optim_params())
     params = [p for g in optimizer.param_groups for p in g["params"]]
-    autocast = torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=spec["precision"] == "bf16")
+    autocast = torch.autocast(
+        torch.device(device).type, dtype=torch.bfloat16, enabled=spec["precision"] == "bf16"
+    )
     policy.train()
 
     def step():
@@ -461,12 +543,24 @@ def run_training(jobs, device, assets, steps, warmup, mem_cap_gb, workdir: Path,
     results = {}
     for label, precision, options in jobs:
         out = workdir / f"train_{len(results)}.json"
-        spec = dict(label=label, precision=precision, options=list(options), device=device, steps=steps, warmup=warmup,
-                    mem_cap_gb=mem_cap_gb,
-                    out=str(out), assets={k: str(v) for k, v in assets.items()})
+        spec = dict(
+            label=label,
+            precision=precision,
+            options=list(options),
+            device=device,
+            steps=steps,
+            warmup=warmup,
+            mem_cap_gb=mem_cap_gb,
+            out=str(out),
+            assets={k: str(v) for k, v in assets.items()},
+        )
         t = time.perf_counter()
-        proc = subprocess.run([sys.executable, "-m", "lerobot_policy_simvla.bench", "--_train-worker", json.dumps(spec)],
-                              capture_output=True, text=True, env={**os.environ, "OMP_WAIT_POLICY": "PASSIVE"})
+        proc = subprocess.run(
+            [sys.executable, __file__, "--_train-worker", json.dumps(spec)],
+            capture_output=True,
+            text=True,
+            env={**os.environ, "OMP_WAIT_POLICY": "PASSIVE"},
+        )
         if out.is_file():
             res = json.loads(out.read_text())
         else:
@@ -475,9 +569,14 @@ def run_training(jobs, device, assets, steps, warmup, mem_cap_gb, workdir: Path,
             res = {"status": "OOM" if oom else "failed", "detail": f"exit {proc.returncode}: {tail}"}
         res["wall_s"] = time.perf_counter() - t
         results[(label, precision, options)] = res
-        log(f"train {label} {precision} {' + '.join(options)}: {res['status']}"
-            + (f", step {res['step_median_s']:.1f} s, peak {res['peak_gb']:.1f} GB" if res["status"] == "ok"
-               else f" ({res.get('detail', '')[:300]})"))
+        log(
+            f"train {label} {precision} {' + '.join(options)}: {res['status']}"
+            + (
+                f", step {res['step_median_s']:.1f} s, peak {res['peak_gb']:.1f} GB"
+                if res["status"] == "ok"
+                else f" ({res.get('detail', '')[:300]})"
+            )
+        )
     return results
 
 
@@ -491,13 +590,29 @@ def _ratio(a, b):
 def _train_cells(tr) -> tuple[str, str]:
     if tr["status"] == "ok":
         return f"{tr['step_median_s']:.1f}", f"{tr['peak_gb']:.1f}"
-    return tr["status"], (f"> {tr['mem_cap_gb']:.1f}" if tr["status"] == "OOM" and "mem_cap_gb" in tr else "—")
+    return tr["status"], (
+        f"> {tr['mem_cap_gb']:.1f}" if tr["status"] == "OOM" and "mem_cap_gb" in tr else "—"
+    )
 
 
 def table(rows, train, gemm, labels) -> str:
-    head = ["policy", "prec.", "params M (trainable)", "GFLOP/chunk", "counted", "chunk s (min–max)",
-            "per action ms", "chunk ×SmolVLA", "per action ×SmolVLA", "GFLOP/s", "% GEMM peak",
-            "train step s (b=8)", "train ×SmolVLA", "peak mem GB", "mem ×SmolVLA"]
+    head = [
+        "policy",
+        "prec.",
+        "params M (trainable)",
+        "GFLOP/chunk",
+        "counted",
+        "chunk s (min–max)",
+        "per action ms",
+        "chunk ×SmolVLA",
+        "per action ×SmolVLA",
+        "GFLOP/s",
+        "% GEMM peak",
+        "train step s (b=8)",
+        "train ×SmolVLA",
+        "peak mem GB",
+        "mem ×SmolVLA",
+    ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for precision in ("fp32", "bf16"):
         ref = rows.get("SmolVLA", {}).get(precision)
@@ -514,41 +629,73 @@ def table(rows, train, gemm, labels) -> str:
             both_ok = tr is not None and tr["status"] == "ok" and ref_train.get("status") == "ok"
             tr_ratio = _ratio(tr["step_median_s"], ref_train["step_median_s"]) if both_ok else "—"
             mem_ratio = _ratio(tr["peak_gb"], ref_train["peak_gb"]) if both_ok else "—"
-            lines.append("| " + " | ".join([
-                label, precision, f"{row['params_total'] / 1e6:.0f} ({row['params_trainable'] / 1e6:.0f})",
-                f"{gflop:.0f}" + ("" if "flop_model" in row else "*"), "—" if counted is None else f"{counted:.0f}",
-                f"{m['median_s']:.2f} ({m['min_s']:.2f}–{m['max_s']:.2f})", f"{per_action * 1e3:.0f}",
-                _ratio(m["median_s"], ref and ref["median_s"]), _ratio(per_action, ref_action),
-                f"{achieved:.0f}", f"{100 * achieved / gemm[precision]['best']:.0f} %", tr_s, tr_ratio, tr_mem,
-                mem_ratio]) + " |")
+            lines.append(
+                "| "
+                + " | ".join(
+                    [
+                        label,
+                        precision,
+                        f"{row['params_total'] / 1e6:.0f} ({row['params_trainable'] / 1e6:.0f})",
+                        f"{gflop:.0f}" + ("" if "flop_model" in row else "*"),
+                        "—" if counted is None else f"{counted:.0f}",
+                        f"{m['median_s']:.2f} ({m['min_s']:.2f}–{m['max_s']:.2f})",
+                        f"{per_action * 1e3:.0f}",
+                        _ratio(m["median_s"], ref and ref["median_s"]),
+                        _ratio(per_action, ref_action),
+                        f"{achieved:.0f}",
+                        f"{100 * achieved / gemm[precision]['best']:.0f} %",
+                        tr_s,
+                        tr_ratio,
+                        tr_mem,
+                        mem_ratio,
+                    ]
+                )
+                + " |"
+            )
     return "\n".join(lines)
 
 
 def memory_table(train) -> str:
-    """One row per (precision, options) of the paper-default model. Ratios are against the first row of the same
-    precision that fit in memory (marked "ref"), so an option's effect shows even when "none" runs out."""
-    head = ("| model | prec. | options | train step s (b=8) | of it: clip + AdamW s | peak mem GB | step ×ref "
-            "| mem ×ref |")
+    """One row per (precision, options) of the paper-default model. Ratios are against the first row of
+    the same precision that fit in memory (marked "ref"), so an option's effect shows even when "none"
+    runs out."""
+    head = (
+        "| model | prec. | options | train step s (b=8) | of it: clip + AdamW s | peak mem GB | step ×ref "
+        "| mem ×ref |"
+    )
     lines, refs = [head, "|" + "---|" * 8], {}
     for (label, precision, options), tr in train.items():
         if tr["status"] == "ok":
             refs.setdefault(precision, tr)
         ref = refs.get(precision)
         step, mem = _train_cells(tr)
-        ratios = ((_ratio(tr["step_median_s"], ref["step_median_s"]), _ratio(tr["peak_gb"], ref["peak_gb"]))
-                  if tr["status"] == "ok" else ("—", "—"))
+        ratios = (
+            (_ratio(tr["step_median_s"], ref["step_median_s"]), _ratio(tr["peak_gb"], ref["peak_gb"]))
+            if tr["status"] == "ok"
+            else ("—", "—")
+        )
         name = " + ".join(options) or "none"
         opt = f"{tr['optimizer_median_s']:.2f}" if tr["status"] == "ok" else "—"
-        lines.append(f"| {label} | {precision} | {name}{' (ref)' if tr is ref else ''} | {step} | {opt} | {mem} | "
-                     f"{ratios[0]} | {ratios[1]} |")
+        lines.append(
+            f"| {label} | {precision} | {name}{' (ref)' if tr is ref else ''} | {step} | {opt} | {mem} | "
+            f"{ratios[0]} | {ratios[1]} |"
+        )
     return "\n".join(lines)
 
 
 def machine_info(device) -> dict:
-    info = {"python": platform.python_version(), "torch": torch.__version__, "threads": torch.get_num_threads(),
-            "cpu": platform.processor(), "cores": os.cpu_count(), "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY")}
+    info = {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "cpu": platform.processor(),
+        "cores": os.cpu_count(),
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+    }
     with contextlib.suppress(OSError), open("/proc/cpuinfo") as f:
-        info["cpu"] = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), info["cpu"])
+        info["cpu"] = next(
+            (ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), info["cpu"]
+        )
     with contextlib.suppress(OSError):
         info["mem_total_gb"] = round(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30, 1)
     if device.startswith("cuda"):
@@ -557,19 +704,34 @@ def machine_info(device) -> dict:
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
-    parser.add_argument("--repeats", type=int, default=None, help="timed chunks per row (default 5, --quick 1)")
-    parser.add_argument("--quick", action="store_true",
-                        help="smoke test: 1 repeat; training only SimVLA-S and SmolVLA (fp32), 1 step, no warm-up")
-    parser.add_argument("--train-steps", type=int, default=None, help="timed training steps after 1 warm-up (2)")
+    parser.add_argument(
+        "--repeats", type=int, default=None, help="timed chunks per row (default 5, --quick 1)"
+    )
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help="smoke test: 1 repeat; training only SimVLA-S and SmolVLA (fp32), 1 step, no warm-up",
+    )
+    parser.add_argument(
+        "--train-steps", type=int, default=None, help="timed training steps after 1 warm-up (2)"
+    )
     parser.add_argument("--skip-train", action="store_true")
-    parser.add_argument("--memory-options", action="store_true",
-                        help=f"only training: {PAPER_DEFAULT} at batch {TRAIN_BATCH} in fp32 and bf16 with every "
-                             f"combination of {list(MEMORY_OPTIONS)}")
-    parser.add_argument("--mem-cap-gb", type=float, default=19.0,
-                        help="CPU: a training subprocess above this RSS (or 90 %% of free memory) stops as OOM")
+    parser.add_argument(
+        "--memory-options",
+        action="store_true",
+        help=f"only training: {PAPER_DEFAULT} at batch {TRAIN_BATCH} in fp32 and bf16 with every "
+        f"combination of {list(MEMORY_OPTIONS)}",
+    )
+    parser.add_argument(
+        "--mem-cap-gb",
+        type=float,
+        default=19.0,
+        help="CPU: a training subprocess above this RSS (or 90 %% of free memory) stops as OOM",
+    )
     parser.add_argument("--json", type=Path, default=None, help="also write every measurement here")
     parser.add_argument("--_train-worker", dest="train_worker", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -583,8 +745,11 @@ def main(argv=None):
     if args.memory_options and args.skip_train:
         parser.error("--memory-options only trains: drop --skip-train")
     labels = [lb for lb in [*SIMVLA_VARIANTS, *BASELINES] if lb not in CUDA_ONLY or args.device == "cuda"]
-    not_trained = {lb: "trains like its concat row (same layers and tokens, only the attention mask differs)"
-                   for lb in labels if "prefix-cache" in lb}
+    not_trained = {
+        lb: "trains like its concat row (same layers and tokens, only the attention mask differs)"
+        for lb in labels
+        if "prefix-cache" in lb
+    }
     not_trained.update({lb: "an inference path" for lb in labels if lb in CUDA_ONLY})
     if args.skip_train:
         jobs, not_trained = [], dict.fromkeys(labels, "--skip-train")
@@ -594,7 +759,9 @@ def main(argv=None):
     else:
         jobs = [(lb, p, ()) for p in ("fp32", "bf16") for lb in labels if lb not in not_trained]
     if args.memory_options:
-        combos = [c for k in range(len(MEMORY_OPTIONS) + 1) for c in itertools.combinations(MEMORY_OPTIONS, k)]
+        combos = [
+            c for k in range(len(MEMORY_OPTIONS) + 1) for c in itertools.combinations(MEMORY_OPTIONS, k)
+        ]
         jobs = [(PAPER_DEFAULT, p, c) for p in ("fp32", "bf16") for c in combos]
     t0 = time.perf_counter()
 
@@ -612,44 +779,97 @@ def main(argv=None):
         rows = {} if args.memory_options else run_inference(labels, args.device, assets, repeats, log)
     train_json = {" ".join([k[0], k[1], *k[2]]): v for k, v in train.items()}
     if args.memory_options:
-        peak = ("peak RSS of the process (build included)" if args.device == "cpu"
-                else "torch.cuda.max_memory_allocated")
-        print(f"\nTraining memory options, {PAPER_DEFAULT} (paper defaults), batch {TRAIN_BATCH}, device "
-              f"{args.device}, {info['cpu']}, torch {info['torch']}; median of {steps} step(s)"
-              f"{' after 1 warm-up' if warmup else ''}, one subprocess per row; peak mem = {peak}")
+        peak = (
+            "peak RSS of the process (build included)"
+            if args.device == "cpu"
+            else "torch.cuda.max_memory_allocated"
+        )
+        print(
+            f"\nTraining memory options, {PAPER_DEFAULT} (paper defaults), batch {TRAIN_BATCH}, device "
+            f"{args.device}, {info['cpu']}, torch {info['torch']}; median of {steps} step(s)"
+            f"{' after 1 warm-up' if warmup else ''}, one subprocess per row; peak mem = {peak}"
+        )
         print(memory_table(train))
         if args.json:
             args.json.write_text(json.dumps({"machine": info, "train": train_json}, indent=1, default=str))
         return
     gemm_end = gemm_gflops(args.device)
-    gemm = {p: {"best": max(gemm_start[p]["best"], gemm_end[p]["best"]),
-                "median": statistics.median([gemm_start[p]["median"], gemm_end[p]["median"]])} for p in gemm_start}
+    gemm = {
+        p: {
+            "best": max(gemm_start[p]["best"], gemm_end[p]["best"]),
+            "median": statistics.median([gemm_start[p]["median"], gemm_end[p]["median"]]),
+        }
+        for p in gemm_start
+    }
     info["load_avg_end"] = os.getloadavg()
-    print(f"\nSimVLA vs SmolVLA vs X-VLA — random weights, real sizes, 2 views × {IMAGE_SIZE} px, batch 1 "
-          f"inference, device {args.device}")
-    print(f"machine: {info['cpu']}, {info['cores']} cores, torch {info['torch']} ({info['threads']} threads)"
-          + (f", {info['gpu']}" if "gpu" in info else "")
-          + f"; load avg start {info['load_avg_start'][0]:.1f}, end {info['load_avg_end'][0]:.1f}")
-    print(f"GEMM 2048³ ceiling (best of start/end): fp32 {gemm['fp32']['best']:.0f} GFLOP/s, "
-          f"bf16 {gemm['bf16']['best']:.0f} GFLOP/s (medians {gemm['fp32']['median']:.0f} / {gemm['bf16']['median']:.0f})")
-    print(f"chunk: median of {repeats} after 1 warm-up, rows interleaved; training (batch {TRAIN_BATCH}): median of "
-          f"{steps} step(s){' after 1 warm-up' if warmup else ', first step, no warm-up'}, one subprocess per row\n")
+    print(
+        f"\nSimVLA vs SmolVLA vs X-VLA — random weights, real sizes, 2 views × {IMAGE_SIZE} px, batch 1 "
+        f"inference, device {args.device}"
+    )
+    print(
+        f"machine: {info['cpu']}, {info['cores']} cores, torch {info['torch']} ({info['threads']} threads)"
+        + (f", {info['gpu']}" if "gpu" in info else "")
+        + f"; load avg start {info['load_avg_start'][0]:.1f}, end {info['load_avg_end'][0]:.1f}"
+    )
+    print(
+        f"GEMM 2048³ ceiling (best of start/end): fp32 {gemm['fp32']['best']:.0f} GFLOP/s, "
+        f"bf16 {gemm['bf16']['best']:.0f} GFLOP/s "
+        f"(medians {gemm['fp32']['median']:.0f} / {gemm['bf16']['median']:.0f})"
+    )
+    print(
+        f"chunk: median of {repeats} after 1 warm-up, rows interleaved; "
+        f"training (batch {TRAIN_BATCH}): median of "
+        f"{steps} step(s){' after 1 warm-up' if warmup else ', first step, no warm-up'}, "
+        "one subprocess per row\n"
+    )
     print(table(rows, train, gemm, labels))
-    print("\nGFLOP/chunk: SimVLA rows from the analytic model (simvla_flops in this file), * = the FLOP counter; "
-          "'counted' = torch's FLOP counter with the math SDPA kernel (matmuls only).")
-    print("per action = chunk / n_action_steps (" + ", ".join(
-        f"{lb} {rows[lb]['n_action_steps']} of {rows[lb]['chunk_size']}" for lb in ("SimVLA-S", "SmolVLA", "X-VLA"))
-        + "); ×SmolVLA compares rows of the same precision.")
-    print("bf16: " + "; ".join(f"{lb}: {rows[lb]['bf16_mode']}" for lb in ("SimVLA-S", "SmolVLA", "X-VLA"))
-          + ". Training bf16 = torch.autocast (as lerobot-train with --policy.dtype=bfloat16); X-VLA also casts its weights.")
-    print(f"peak mem: {'peak RSS of the training subprocess (model build included)' if args.device == 'cpu' else 'torch.cuda.max_memory_allocated'}"
-          "; OOM = the subprocess crossed the memory cap shown (90 % of free memory at its start, at most --mem-cap-gb) "
-          "and stopped itself.")
+    print(
+        "\nGFLOP/chunk: SimVLA rows from the analytic model (simvla_flops in this file), "
+        "* = the FLOP counter; "
+        "'counted' = torch's FLOP counter with the math SDPA kernel (matmuls only)."
+    )
+    print(
+        "per action = chunk / n_action_steps ("
+        + ", ".join(
+            f"{lb} {rows[lb]['n_action_steps']} of {rows[lb]['chunk_size']}"
+            for lb in ("SimVLA-S", "SmolVLA", "X-VLA")
+        )
+        + "); ×SmolVLA compares rows of the same precision."
+    )
+    print(
+        "bf16: "
+        + "; ".join(f"{lb}: {rows[lb]['bf16_mode']}" for lb in ("SimVLA-S", "SmolVLA", "X-VLA"))
+        + ". Training bf16 = torch.autocast (as lerobot-train with --policy.dtype=bfloat16); "
+        "X-VLA also casts its weights."
+    )
+    peak_mem = (
+        "peak RSS of the training subprocess (model build included)"
+        if args.device == "cpu"
+        else "torch.cuda.max_memory_allocated"
+    )
+    print(
+        f"peak mem: {peak_mem}"
+        "; OOM = the subprocess crossed the memory cap shown "
+        "(90 % of free memory at its start, at most --mem-cap-gb) "
+        "and stopped itself."
+    )
     if not_trained:
         print("training not run (—): " + "; ".join(f"{lb}: {why}" for lb, why in not_trained.items()))
     if args.json:
-        args.json.write_text(json.dumps({"machine": info, "gemm_start": gemm_start, "gemm_end": gemm_end,
-                                         "repeats": repeats, "rows": rows, "train": train_json}, indent=1, default=str))
+        args.json.write_text(
+            json.dumps(
+                {
+                    "machine": info,
+                    "gemm_start": gemm_start,
+                    "gemm_end": gemm_end,
+                    "repeats": repeats,
+                    "rows": rows,
+                    "train": train_json,
+                },
+                indent=1,
+                default=str,
+            )
+        )
 
 
 if __name__ == "__main__":

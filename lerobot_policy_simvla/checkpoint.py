@@ -1,0 +1,137 @@
+"""Checkpoint I/O: finding, reading and checking a saved SimVLA, the vlm/ folder and the model card.
+
+LeRobot's default loading is lenient (strict=False, missing weights only warned about); the authors'
+checkpoints are reported to load half-initialised. Here every way a checkpoint can be wrong is an error
+that names the file and the fix, and weights saved under older names are mapped on load.
+"""
+
+import json
+import logging
+from pathlib import Path
+
+import torch
+from huggingface_hub import snapshot_download
+from safetensors import SafetensorError
+from safetensors.torch import load_file
+
+from .configuration_simvla import SimVLAConfig
+
+VLM_SUBDIR = "vlm"  # VLM config + tokenizer inside every checkpoint: it rebuilds without the base VLM
+# Weight names of checkpoints saved before the model moved into `SimVLAPolicy.model` (old prefix → new).
+LEGACY_PREFIXES = [
+    ("vlm.", "model.vlm."),
+    ("head.", "model.head."),
+    ("train_steps", "training_forward_passes"),
+]
+logger = logging.getLogger(__name__)
+
+
+def resolve_checkpoint_dir(name_or_path, **hub_kwargs) -> Path:
+    """A local directory as is; a hub id through huggingface_hub's cache (honours HF_HUB_OFFLINE)."""
+    path = Path(name_or_path)
+    if path.is_dir():
+        return path
+    return Path(
+        snapshot_download(str(name_or_path), allow_patterns=["*.json", "*.safetensors", "*.md"], **hub_kwargs)
+    )
+
+
+def load_config(path: Path) -> SimVLAConfig:
+    """Read config.json, refusing other policy types with a clear message before draccus sees it."""
+    config_file = path / "config.json"
+    if not config_file.is_file():
+        raise FileNotFoundError(f"{config_file} not found: not a LeRobot policy checkpoint")
+    kind = json.loads(config_file.read_text()).get("type")
+    if kind != "simvla":
+        raise ValueError(
+            f"{path} holds a policy of type {kind!r}, not 'simvla'; load it with that policy's class"
+        )
+    return SimVLAConfig.from_pretrained(path)
+
+
+def upgrade_weight_names(state_dict: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Rename weights saved under LEGACY_PREFIXES; today's names pass unchanged."""
+    if any(k.startswith("model.") for k in state_dict):
+        return state_dict
+    renamed = {}
+    for key, tensor in state_dict.items():
+        for old, new in LEGACY_PREFIXES:
+            if key.startswith(old):
+                key = new + key[len(old) :]
+                break
+        renamed[key] = tensor
+    return renamed
+
+
+def load_weights(policy: torch.nn.Module, file: Path, strict: bool = True) -> None:
+    """Load model.safetensors, turning every way it can fail into an error that names the problem."""
+    if not file.is_file():
+        raise FileNotFoundError(f"weights file {file} not found")
+    try:
+        weights = upgrade_weight_names(load_file(file, device="cpu"))
+    except SafetensorError as e:
+        raise ValueError(
+            f"{file} is truncated or corrupt ({e}); re-download or re-save the checkpoint"
+        ) from e
+    try:
+        missing, unexpected = policy.load_state_dict(weights, strict=False)
+    except RuntimeError as e:  # size mismatches
+        raise ValueError(f"weights in {file} do not fit this model's shapes: {e}") from e
+    check_weight_names(missing, unexpected, str(file), strict)
+
+
+def check_weight_names(missing, unexpected, source: str, strict: bool = True) -> None:
+    """Missing or unexpected state-dict entries: an error (strict) or a warning."""
+    if missing or unexpected:
+        msg = (
+            f"{source}: {len(missing)} missing weights {sorted(missing)[:10]}, {len(unexpected)} unexpected "
+            f"weights {sorted(unexpected)[:10]}"
+        )
+        if strict:
+            raise ValueError(
+                msg + " — the checkpoint does not match this config (pass strict=False to load anyway)"
+            )
+        logger.warning(msg)
+
+
+def save_vlm_files(directory: Path, vlm_config, tokenizer) -> None:
+    """The VLM's config and tokenizer: the architecture to rebuild (the weights are in model.safetensors)."""
+    vlm_dir = Path(directory) / VLM_SUBDIR
+    vlm_config.save_pretrained(vlm_dir)
+    tokenizer.save_pretrained(vlm_dir, legacy_format=False)
+
+
+def vlm_dir_of(path: Path) -> Path:
+    vlm_dir = path / VLM_SUBDIR
+    if not vlm_dir.is_dir():
+        raise FileNotFoundError(
+            f"{path} has no {VLM_SUBDIR}/ folder (VLM config + tokenizer): not a "
+            "lerobot_policy_simvla checkpoint, or an incomplete download"
+        )
+    return vlm_dir
+
+
+def model_card_text(config: SimVLAConfig, vlm_type: str, head_params: int, dataset_repo_id) -> str:
+    """What a SimVLA user needs beyond LeRobot's card: backbone, head, chunking, how to evaluate."""
+    c, repo = config, config.repo_id or "<this repo>"
+    head = f"{c.conditioning}, hidden {c.head_hidden_size}, depth {c.head_depth}, heads {c.head_num_heads}"
+    steps = f"{c.n_action_steps} actions executed per plan, {c.num_inference_steps} Euler steps"
+    norm = {k: v.value for k, v in c.normalization_mapping.items()}
+    return f"""
+## SimVLA
+
+[SimVLA](https://arxiv.org/abs/2602.18224) via [lerobot_policy_simvla](https://pypi.org/project/lerobot_policy_simvla/)
+(`pip install lerobot_policy_simvla`).
+
+| | |
+|---|---|
+| VLM backbone | `{c.vlm_model_name}` ({vlm_type}), images {c.image_size} px, cameras {c.cameras} |
+| action head | {head} ({head_params / 1e6:.1f} M params) |
+| chunking | H = {c.chunk_size}, {steps} |
+| normalization | {norm} (stats inside the processors) |
+| training data | `{dataset_repo_id}` |
+
+Evaluate: `lerobot-eval --policy.path={repo} --env.type=libero --env.task=libero_spatial --eval.n_episodes=50`
+(LIBERO example; use the env this policy was trained for).
+Fine-tune: `lerobot-train --policy.path={repo} --dataset.repo_id=<dataset> --policy.push_to_hub=false`.
+"""

@@ -1,0 +1,239 @@
+"""Build Hugging Face VLM directories offline: random weights, real architectures.
+
+A directory written here loads with transformers' Auto* classes exactly like a hub snapshot, so
+`--policy.vlm_model_name=<dir> --policy.load_vlm_weights=false` exercises the same code path as the
+real `HuggingFaceTB/SmolVLM-500M-Instruct`. Used by the tests, the quick-start and the benchmark;
+with internet access none of this is needed.
+"""
+
+import argparse
+from pathlib import Path
+
+from tokenizers import AddedToken, Tokenizer, decoders, models, pre_tokenizers
+from transformers import Florence2Config, Idefics3Config, PreTrainedTokenizerFast
+
+# SmolVLM-500M-Instruct (Idefics3): SigLIP-B/16 vision, pixel-shuffle ×4 connector, SmolLM2-360M text.
+SMOLVLM_500M_TEXT = dict(
+    model_type="llama",
+    vocab_size=49280,
+    hidden_size=960,
+    intermediate_size=2560,
+    num_hidden_layers=32,
+    num_attention_heads=15,
+    num_key_value_heads=5,
+    head_dim=64,
+    hidden_act="silu",
+    max_position_embeddings=8192,
+    rms_norm_eps=1e-5,
+    rope_theta=100000.0,
+    tie_word_embeddings=False,
+    pad_token_id=2,
+    bos_token_id=1,
+    eos_token_id=2,
+)
+SMOLVLM_500M_VISION = dict(
+    hidden_size=768,
+    intermediate_size=3072,
+    num_hidden_layers=12,
+    num_attention_heads=12,
+    image_size=512,
+    patch_size=16,
+    hidden_act="gelu_pytorch_tanh",
+    layer_norm_eps=1e-6,
+)
+SMOLVLM_IMAGE_TOKEN_ID = 49190
+
+_SMOL_SPECIAL = ["<|endoftext|>", "<|im_start|>", "<|im_end|>"]  # ids 0, 1, 2 as in SmolLM2
+_BART_SPECIAL = ["<s>", "<pad>", "</s>", "<unk>"]  # ids 0..3 as in BART
+
+
+def smolvlm_500m_config(**overrides) -> Idefics3Config:
+    return Idefics3Config(
+        text_config=dict(SMOLVLM_500M_TEXT),
+        vision_config=dict(SMOLVLM_500M_VISION),
+        scale_factor=4,
+        image_token_id=SMOLVLM_IMAGE_TOKEN_ID,
+        tie_word_embeddings=False,
+        pad_token_id=2,
+        **overrides,
+    )
+
+
+def tiny_smolvlm_config(vocab_size: int, image_token_id: int, image_size: int = 64) -> Idefics3Config:
+    """Same classes as SmolVLM-500M, tiny dims: patch 8 × pixel-shuffle 2 = a 16 px grid."""
+    return Idefics3Config(
+        text_config=dict(
+            model_type="llama",
+            vocab_size=vocab_size,
+            hidden_size=64,
+            intermediate_size=128,
+            num_hidden_layers=2,
+            num_attention_heads=4,
+            num_key_value_heads=2,
+            head_dim=16,
+            max_position_embeddings=512,
+            rms_norm_eps=1e-5,
+            rope_theta=100000.0,
+            pad_token_id=2,
+            tie_word_embeddings=False,
+        ),
+        vision_config=dict(
+            hidden_size=32,
+            intermediate_size=64,
+            num_hidden_layers=2,
+            num_attention_heads=2,
+            image_size=image_size,
+            patch_size=8,
+        ),
+        scale_factor=2,
+        image_token_id=image_token_id,
+        pad_token_id=2,
+        tie_word_embeddings=False,
+    )
+
+
+def florence2_config(size: str = "large") -> Florence2Config:
+    """Florence-2 base/large architecture (DaViT + BART), as used by the paper's Florence-2 ablation."""
+    if size not in ("base", "large"):
+        raise ValueError(f"Florence-2 size must be 'base' or 'large', got {size!r}")
+    dims, d, layers, heads, ffn = (
+        ([128, 256, 512, 1024], 768, 6, 12, 3072)
+        if size == "base"
+        else ([256, 512, 1024, 2048], 1024, 12, 16, 4096)
+    )
+    vision = dict(
+        embed_dim=dims,
+        num_heads=[x // 32 for x in dims],
+        num_groups=[x // 32 for x in dims],
+        depths=[1, 1, 9, 1],
+        window_size=12,
+        projection_dim=d,
+        max_position_embeddings=50,
+        max_temporal_embeddings=100,
+        drop_path_rate=0.1,
+    )
+    text = dict(
+        model_type="bart",
+        vocab_size=51328,
+        d_model=d,
+        encoder_layers=layers,
+        decoder_layers=layers,
+        encoder_attention_heads=heads,
+        decoder_attention_heads=heads,
+        encoder_ffn_dim=ffn,
+        decoder_ffn_dim=ffn,
+        max_position_embeddings=1024,
+        pad_token_id=1,
+        bos_token_id=0,
+        eos_token_id=2,
+        decoder_start_token_id=2,
+    )
+    return Florence2Config(
+        vision_config=vision,
+        text_config=text,
+        image_token_id=51289,
+        pad_token_id=1,
+        bos_token_id=0,
+        eos_token_id=2,
+    )
+
+
+def tiny_florence2_config(vocab_size: int, image_token_id: int) -> Florence2Config:
+    return Florence2Config(
+        vision_config=dict(
+            embed_dim=[16, 32, 48, 64],
+            num_heads=[1, 2, 3, 4],
+            num_groups=[1, 2, 3, 4],
+            depths=[1, 1, 1, 1],
+            window_size=2,
+            projection_dim=64,
+            max_position_embeddings=16,
+            max_temporal_embeddings=4,
+            drop_path_rate=0.0,
+        ),
+        text_config=dict(
+            model_type="bart",
+            vocab_size=vocab_size,
+            d_model=64,
+            encoder_layers=2,
+            decoder_layers=1,
+            encoder_attention_heads=4,
+            decoder_attention_heads=4,
+            encoder_ffn_dim=128,
+            decoder_ffn_dim=128,
+            max_position_embeddings=256,
+            pad_token_id=1,
+            bos_token_id=0,
+            eos_token_id=2,
+            decoder_start_token_id=2,
+        ),
+        image_token_id=image_token_id,
+        pad_token_id=1,
+        bos_token_id=0,
+        eos_token_id=2,
+    )
+
+
+def byte_tokenizer(special: list[str], extra: list[str], **special_roles) -> PreTrainedTokenizerFast:
+    """Byte-level BPE without merges: every string is encodable, ids of `special` are 0..n-1."""
+    vocab = {tok: i for i, tok in enumerate(special)}
+    for ch in sorted(pre_tokenizers.ByteLevel.alphabet()):
+        vocab[ch] = len(vocab)
+    tok = Tokenizer(models.BPE(vocab=vocab, merges=[]))
+    tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+    tok.decoder = decoders.ByteLevel()
+    tok.add_special_tokens([AddedToken(t, special=True, normalized=False) for t in extra])
+    return PreTrainedTokenizerFast(tokenizer_object=tok, model_max_length=8192, **special_roles)
+
+
+def _round_vocab(n: int) -> int:
+    return (n + 63) // 64 * 64
+
+
+def build_tiny_smolvlm(out_dir: str | Path, seed: int = 0) -> Path:
+    """Write a random-weight tiny Idefics3/SmolVLM model + tokenizer that AutoModel/AutoTokenizer load."""
+    import torch
+    from transformers import AutoModelForImageTextToText
+
+    out_dir = Path(out_dir)
+    tok = byte_tokenizer(
+        _SMOL_SPECIAL,
+        ["<fake_token_around_image>", "<image>", "<end_of_utterance>"],
+        bos_token="<|im_start|>",
+        eos_token="<end_of_utterance>",
+        pad_token="<|im_end|>",
+        unk_token="<|endoftext|>",
+    )
+    torch.manual_seed(seed)
+    config = tiny_smolvlm_config(_round_vocab(len(tok)), tok.convert_tokens_to_ids("<image>"))
+    AutoModelForImageTextToText.from_config(config).save_pretrained(out_dir)
+    tok.save_pretrained(out_dir)
+    return out_dir
+
+
+def build_tiny_florence2(out_dir: str | Path, seed: int = 0) -> Path:
+    import torch
+    from transformers import Florence2ForConditionalGeneration
+
+    out_dir = Path(out_dir)
+    tok = byte_tokenizer(
+        _BART_SPECIAL, ["<image>"], bos_token="<s>", eos_token="</s>", pad_token="<pad>", unk_token="<unk>"
+    )
+    torch.manual_seed(seed)
+    config = tiny_florence2_config(_round_vocab(len(tok)), tok.convert_tokens_to_ids("<image>"))
+    Florence2ForConditionalGeneration(config).save_pretrained(out_dir)
+    tok.save_pretrained(out_dir)
+    return out_dir
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description="Write a tiny random-weight VLM directory (offline).")
+    parser.add_argument("out_dir")
+    parser.add_argument("--arch", choices=["smolvlm", "florence2"], default="smolvlm")
+    args = parser.parse_args(argv)
+    build = build_tiny_smolvlm if args.arch == "smolvlm" else build_tiny_florence2
+    print(build(args.out_dir))
+
+
+if __name__ == "__main__":
+    main()

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import torch
 from huggingface_hub import snapshot_download
+from huggingface_hub.errors import HFValidationError
 from safetensors import SafetensorError
 from safetensors.torch import load_file
 
@@ -28,12 +29,18 @@ logger = logging.getLogger(__name__)
 
 def resolve_checkpoint_dir(name_or_path, **hub_kwargs) -> Path:
     """A local directory as is; a hub id through huggingface_hub's cache (honours HF_HUB_OFFLINE)."""
-    path = Path(name_or_path)
+    text = str(name_or_path)
+    path = Path(text).expanduser()
     if path.is_dir():
         return path
-    return Path(
-        snapshot_download(str(name_or_path), allow_patterns=["*.json", "*.safetensors", "*.md"], **hub_kwargs)
-    )
+    if text.startswith((".", "/", "~")) or text.count("/") > 1 or path.exists():  # meant as a local path
+        raise FileNotFoundError(f"checkpoint directory {text!r} does not exist: check the path")
+    try:
+        return Path(snapshot_download(text, allow_patterns=["*.json", "*.safetensors", "*.md"], **hub_kwargs))
+    except HFValidationError as e:
+        raise FileNotFoundError(
+            f"{text!r} is neither a local checkpoint directory nor a hub repo id of the form 'user/name'"
+        ) from e
 
 
 def load_config(path: Path) -> SimVLAConfig:
@@ -41,7 +48,10 @@ def load_config(path: Path) -> SimVLAConfig:
     config_file = path / "config.json"
     if not config_file.is_file():
         raise FileNotFoundError(f"{config_file} not found: not a LeRobot policy checkpoint")
-    kind = json.loads(config_file.read_text()).get("type")
+    try:
+        kind = json.loads(config_file.read_text()).get("type")
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{config_file} is not valid JSON ({e}): truncated or edited; re-download it") from e
     if kind != "simvla":
         raise ValueError(
             f"{path} holds a policy of type {kind!r}, not 'simvla'; load it with that policy's class"
@@ -108,6 +118,11 @@ def vlm_dir_of(path: Path) -> Path:
             f"{path} has no {VLM_SUBDIR}/ folder (VLM config + tokenizer): not a "
             "lerobot_policy_simvla checkpoint, or an incomplete download"
         )
+    for name, what in (("config.json", "the VLM config"), ("tokenizer_config.json", "the tokenizer")):
+        if not (vlm_dir / name).is_file():
+            raise FileNotFoundError(
+                f"{vlm_dir} has no {name} ({what}): an incomplete download or copy; re-download it"
+            )
     return vlm_dir
 
 

@@ -6,6 +6,8 @@ T8 = Table 8 (Galaxea recipe), "authors" = the authors' public code where the pa
 code; the value that reproduces theirs is given.
 """
 
+import logging
+import math
 from dataclasses import dataclass, field
 
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
@@ -14,6 +16,8 @@ from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig, CosineDe
 
 CONDITIONING_MODES = ("concat", "cross_attention", "adaln")  # T6 "Condition injection"
 HEAD_PRESETS = {"small": (768, 12, 12), "large": (1024, 24, 16)}  # (hidden, depth, heads), T6
+HEAD_FIELDS = ("head_hidden_size", "head_depth", "head_num_heads")  # what a preset fills in
+logger = logging.getLogger(__name__)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -107,58 +111,71 @@ class SimVLAConfig(PreTrainedConfig):
     # --- speed / memory (same math) ------------------------------------------------------------------
     inference_autocast_bf16: bool = False  # bf16 autocast in predict_action_chunk (within bf16 tolerance)
     compile_head: bool = False  # torch.compile the head's velocity function
-    cuda_graph: bool = False  # CUDA only: replay the whole Euler loop from one captured CUDA graph
+    cuda_graph: bool = False  # CUDA only: each Euler step replays the head's velocity from a CUDA graph
     gradient_checkpointing: bool = False  # recompute VLM and head activations in backward: less memory
-    optimizer_fused: bool = (
-        False  # fused AdamW kernel (FusedAdamWConfig): same update, ~3x faster optimizer step
-    )
+    optimizer_fused: bool = False  # torch's fused AdamW kernel: same update, ~3x faster optimizer step
 
     def __post_init__(self):
         super().__post_init__()
+        try:
+            self._fill_head_from_preset()
+            self._validate()
+        except ValueError as e:
+            # lerobot-train's parser replaces this message with "Couldn't instantiate class SimVLAConfig"
+            logger.error("invalid SimVLA config: %s", e)
+            raise
+
+    def _fill_head_from_preset(self) -> None:
         if self.head_size not in HEAD_PRESETS:
-            raise ValueError(f"head_size must be one of {list(HEAD_PRESETS)}, got {self.head_size!r}")
-        preset = dict(
-            zip(
-                ("head_hidden_size", "head_depth", "head_num_heads"),
-                HEAD_PRESETS[self.head_size],
-                strict=True,
-            )
-        )
-        for name, value in preset.items():
+            raise ValueError(f"head_size={self.head_size!r} is invalid: expected one of {list(HEAD_PRESETS)}")
+        for name, value in zip(HEAD_FIELDS, HEAD_PRESETS[self.head_size], strict=True):
             if getattr(self, name) is None:
                 setattr(self, name, value)
-        if self.conditioning not in CONDITIONING_MODES:
-            raise ValueError(f"conditioning must be one of {CONDITIONING_MODES}, got {self.conditioning!r}")
-        if not self.context_attends_actions and self.conditioning != "concat":
-            raise ValueError("context_attends_actions=false only applies to conditioning='concat'")
-        if self.head_hidden_size % self.head_num_heads:
+
+    def _validate(self) -> None:
+        """Every field at construction: the message names the field, the bad value and what is accepted."""
+        for name, (accepts, expected) in FIELD_RULES.items():
+            value = getattr(self, name)
+            try:
+                ok = bool(accepts(value))
+            except (TypeError, ValueError):
+                ok = False
+            if not ok:
+                raise ValueError(f"{name}={value!r} is invalid: expected {expected}")
+        if self.n_obs_steps != 1:
             raise ValueError(
-                f"head_hidden_size {self.head_hidden_size} is not divisible by head_num_heads "
-                f"{self.head_num_heads}: set --policy.head_hidden_size / --policy.head_num_heads so it is"
+                f"n_obs_steps={self.n_obs_steps} is invalid: SimVLA conditions on one observation "
+                "o_t (§3.1), so it must be 1"
             )
         if self.n_action_steps > self.chunk_size:
             raise ValueError(
-                f"n_action_steps ({self.n_action_steps}) cannot exceed chunk_size ({self.chunk_size})"
+                f"n_action_steps={self.n_action_steps} is invalid: at most chunk_size={self.chunk_size}"
             )
-        if self.n_action_steps < 1 or self.chunk_size < 1:
-            raise ValueError("chunk_size and n_action_steps must be >= 1")
-        if self.num_inference_steps < 1:
-            raise ValueError(f"num_inference_steps must be >= 1, got {self.num_inference_steps}")
-        if self.image_size < 1:
-            raise ValueError(f"image_size must be positive, got {self.image_size}")
-        if self.scheduler not in ("none", "cosine"):
-            raise ValueError(f"scheduler must be 'none' or 'cosine', got {self.scheduler!r}")
-        if self.resize_interpolation not in ("bilinear", "bicubic"):
+        if self.head_hidden_size % self.head_num_heads:
             raise ValueError(
-                f"resize_interpolation must be 'bilinear' or 'bicubic', got {self.resize_interpolation!r}"
+                f"head_hidden_size={self.head_hidden_size} is invalid: not divisible by head_num_heads="
+                f"{self.head_num_heads}; set --policy.head_hidden_size / --policy.head_num_heads so it is"
+            )
+        if self.head_max_len <= self.chunk_size:
+            raise ValueError(
+                f"head_max_len={self.head_max_len} is invalid: the head's sequence holds chunk_size="
+                f"{self.chunk_size} action tokens plus the VLM tokens, so it must exceed chunk_size"
+            )
+        if not self.context_attends_actions and self.conditioning != "concat":
+            raise ValueError(
+                "context_attends_actions=False is invalid here: it only applies to conditioning='concat'"
+            )
+        missing = sorted({"VISUAL", "STATE", "ACTION"} - set(self.normalization_mapping))
+        if missing:
+            raise ValueError(
+                f"normalization_mapping={self.normalization_mapping} is invalid: it lacks {missing} "
+                "(give every feature type a mode; IDENTITY turns normalization off on purpose)"
             )
         if self.cuda_graph and self.compile_head:
             raise ValueError(
                 "cuda_graph and compile_head are alternatives: pick one (torch.compile with "
                 "mode='reduce-overhead' would capture CUDA graphs itself)"
             )
-        if self.dtype not in ("bfloat16", "float16", "float32"):
-            raise ValueError(f"dtype must be bfloat16, float16 or float32, got {self.dtype!r}")
 
     # --- features ------------------------------------------------------------------------------------
     @property
@@ -243,3 +260,93 @@ class SimVLAConfig(PreTrainedConfig):
         if self.scheduler_warmup_steps > 0:
             return ConstantWithWarmupSchedulerConfig(num_warmup_steps=self.scheduler_warmup_steps)
         return None
+
+
+# --- field rules (used by SimVLAConfig._validate) ---------------------------------------------------
+def _int(lo: int, hi: float = math.inf):
+    return lambda v: isinstance(v, int) and not isinstance(v, bool) and lo <= v <= hi
+
+
+def _real(lo: float, hi: float = math.inf, lo_open: bool = False, hi_open: bool = False):
+    def accepts(v):
+        return (
+            isinstance(v, int | float)
+            and not isinstance(v, bool)
+            and math.isfinite(v)
+            and (lo < v if lo_open else lo <= v)
+            and (v < hi if hi_open else v <= hi)
+        )
+
+    return accepts
+
+
+def _optional(rule):
+    return lambda v: v is None or rule(v)
+
+
+def _one_of(*values):
+    return lambda v: v in values
+
+
+def _each(n: int, rule):
+    return lambda v: len(v) == n and all(rule(x) for x in v)
+
+
+# Field → (accepts the value?, what is accepted). Checked at construction (_validate), so a bad flag fails
+# before any model is built.
+FIELD_RULES = {
+    "chunk_size": (_int(1), "an int ≥ 1"),
+    "n_action_steps": (_int(1), "an int ≥ 1 (and ≤ chunk_size)"),
+    "camera_keys": (
+        _optional(
+            lambda v: len(v) >= 1 and len(set(v)) == len(v) and all(isinstance(k, str) and k for k in v)
+        ),
+        "None or a non-empty list of distinct camera keys",
+    ),
+    "state_key": (lambda v: isinstance(v, str) and v, "a feature key, e.g. 'observation.state'"),
+    "action_layout": (
+        _optional(lambda v: all(isinstance(k, str) and _int(1)(d) for k, d in v)),
+        "None or [[key, dim ≥ 1], ...]",
+    ),
+    "task_segment": (_optional(_int(-math.inf)), "None or an int index into task.split('@')"),
+    "default_task": (
+        _optional(lambda v: isinstance(v, str) and v.strip()),
+        "None or a non-empty instruction",
+    ),
+    "normalization_eps": (_real(0.0, lo_open=True), "a finite float > 0"),
+    "vlm_model_name": (lambda v: isinstance(v, str) and v, "a hub id or a local directory"),
+    "image_size": (_int(1), "an int ≥ 1 (a multiple of the backbone's patch grid)"),
+    "image_mean": (_each(3, _real(-math.inf)), "3 finite floats"),
+    "image_std": (_each(3, _real(0.0, lo_open=True)), "3 finite floats > 0"),
+    "resize_interpolation": (_one_of("bilinear", "bicubic"), "'bilinear' or 'bicubic'"),
+    "tokenizer_max_length": (_int(1), "an int ≥ 1"),
+    "head_hidden_size": (_int(1), "an int ≥ 1, or None for the preset's"),
+    "head_depth": (_int(1), "an int ≥ 1, or None for the preset's"),
+    "head_num_heads": (_int(1), "an int ≥ 1, or None for the preset's"),
+    "head_mlp_ratio": (_real(0.0, lo_open=True), "a float > 0"),
+    "head_dropout": (_real(0.0, 1.0, hi_open=True), "a float in [0, 1)"),
+    "head_time_dim": (lambda v: _int(2)(v) and v % 2 == 0, "an even int ≥ 2 (cos and sin halves)"),
+    "head_max_len": (_int(2), "an int > chunk_size"),
+    "conditioning": (_one_of(*CONDITIONING_MODES), f"one of {CONDITIONING_MODES}"),
+    "num_inference_steps": (_int(1), "an int ≥ 1"),
+    "time_beta_alpha": (_real(0.0, lo_open=True), "a float > 0 (flow time t ~ Beta(alpha, 1))"),
+    "time_min": (_real(0.0, 1.0, hi_open=True), "a float in [0, 1)"),
+    "noise_seed": (_optional(_int(0)), "None or an int ≥ 0"),
+    "action_target_offset": (_int(0), "an int ≥ 0 (targets a[t + offset …]; negative would be the past)"),
+    "optimizer_lr": (_real(0.0, lo_open=True), "a float > 0"),
+    "vlm_lr_multiplier": (_real(0.0), "a float ≥ 0"),
+    "optimizer_betas": (
+        lambda v: len(v) == 2 and all(_real(0.0, 1.0, hi_open=True)(b) for b in v),
+        "two floats in [0, 1)",
+    ),
+    "optimizer_eps": (_real(0.0, lo_open=True), "a float > 0"),
+    "optimizer_weight_decay": (_real(0.0), "a float ≥ 0"),
+    "optimizer_grad_clip_norm": (_real(0.0, lo_open=True), "a float > 0"),
+    "scheduler": (_one_of("none", "cosine"), "'none' or 'cosine'"),
+    "scheduler_warmup_steps": (_int(0), "an int ≥ 0"),
+    "scheduler_decay_steps": (_int(1), "an int ≥ 1"),
+    "scheduler_decay_lr": (_real(0.0), "a float ≥ 0"),
+    "vlm_freeze_steps": (_int(0), "an int ≥ 0"),
+    "train_seed": (_optional(_int(0)), "None or an int ≥ 0"),
+    "dtype": (_one_of("bfloat16", "float16", "float32"), "'bfloat16', 'float16' or 'float32'"),
+}

@@ -17,6 +17,7 @@ from torch import Tensor
 from .configuration_simvla import SimVLAConfig
 
 logger = logging.getLogger(__name__)
+PIXEL_TOLERANCE = 1e-3  # resampling may overshoot [0, 1] by rounding; 0-255 pixels are far outside
 
 
 @dataclass
@@ -42,29 +43,36 @@ class InputPreparer:
             images, image_mask, input_ids, text_mask if self.config.mask_padding else None, state
         )
 
-    def actions(self, batch: dict) -> tuple[Tensor, Tensor | None]:
+    def actions(self, batch: dict, batch_size: int) -> tuple[Tensor, Tensor | None]:
         """The training target: normalised action chunk (B, H, d_a) and its padding mask (B, H) or None."""
-        actions = batch["action"]
-        expected = (self.config.chunk_size, self.config.action_dim)
-        if actions.dim() != 3 or tuple(actions.shape[1:]) != expected:
+        if "action" not in batch:
+            raise KeyError(f"batch has no 'action' (the training target); keys: {sorted(batch)}")
+        actions = float_tensor("action", batch["action"])
+        expected = (batch_size, self.config.chunk_size, self.config.action_dim)
+        if tuple(actions.shape) != expected:
             raise ValueError(
-                f"batch['action'] has shape {tuple(actions.shape)}, expected (B, {expected[0]}, "
-                f"{expected[1]}) = (batch, chunk_size, action dim of the checkpoint's features)"
+                f"batch['action'] has shape {tuple(actions.shape)}, expected {expected} = (batch size of the "
+                "observation, chunk_size, action dim of the checkpoint's features)"
             )
-        check_finite("action", actions)
-        return actions, batch.get("action_is_pad")
+        is_pad = batch.get("action_is_pad")
+        if is_pad is not None and (not isinstance(is_pad, Tensor) or tuple(is_pad.shape) != expected[:2]):
+            shape = tuple(is_pad.shape) if isinstance(is_pad, Tensor) else type(is_pad).__name__
+            raise ValueError(
+                f"batch['action_is_pad'] has shape {shape}, expected {expected[:2]} = (batch, "
+                "chunk_size): one flag per action of the chunk, True past the episode end"
+            )
+        return actions, is_pad
 
     def _state(self, batch: dict) -> Tensor:
         key = self.config.state_key
         if key not in batch:
             raise KeyError(f"batch has no {key!r}; keys: {sorted(batch)}")
-        state = batch[key]
+        state = float_tensor(key, batch[key])
         if state.dim() != 2 or state.shape[1] != self.config.state_dim:
             raise ValueError(
                 f"{key} has shape {tuple(state.shape)}, expected (B, {self.config.state_dim}) as in "
                 "the checkpoint's input features"
             )
-        check_finite(key, state)
         return state
 
     def _images(self, batch: dict, batch_size: int) -> Tensor:
@@ -87,17 +95,22 @@ class InputPreparer:
                     f"camera {cam!r} expected by the policy is missing from the observation (cameras "
                     f'present: {present}). Map names with --rename_map=\'{{"<env key>": "{cam}"}}\''
                 )
-            img = batch[cam]
-            if img.dim() != 4 or img.shape[1] != 3 or not img.is_floating_point():
+            img = float_tensor(cam, batch[cam])
+            if img.dim() != 4 or img.shape[1] != 3:
                 raise ValueError(
-                    f"{cam} must be a float (B, 3, H, W) image in [0, 1], got {tuple(img.shape)} {img.dtype}"
+                    f"{cam} must be a float (B, 3, H, W) image in [0, 1], got {tuple(img.shape)}"
                 )
             if img.shape[0] != batch_size:
                 raise ValueError(f"{cam} has batch size {img.shape[0]}, state has {batch_size}")
-            check_finite(cam, img)
+            lo, hi = img.aminmax()
+            if lo < -PIXEL_TOLERANCE or hi > 1 + PIXEL_TOLERANCE:
+                raise ValueError(
+                    f"{cam} has values in [{lo:.3g}, {hi:.3g}], expected [0, 1]: divide 0-255 pixels by 255; "
+                    "normalisation happens inside the policy (LeRobot's processors deliver [0, 1])"
+                )
             if img.shape[-2:] != (size, size):
                 img = F.interpolate(
-                    img.float(),
+                    img,
                     size=(size, size),
                     mode=self.config.resize_interpolation,
                     antialias=True,
@@ -110,8 +123,13 @@ class InputPreparer:
         return (images - mean) / std
 
     def _tokenize(self, tasks, batch_size: int, device) -> tuple[Tensor, Tensor]:
+        if tasks is None and self.config.default_task:
+            tasks = self.config.default_task
         if tasks is None:
-            raise KeyError("batch has no 'task' (the instruction); LeRobot datasets and envs provide it")
+            raise KeyError(
+                "batch has no 'task' (the instruction); LeRobot datasets and envs provide it, or set "
+                "--policy.default_task"
+            )
         if isinstance(tasks, str):
             tasks = [tasks] * batch_size
         if len(tasks) != batch_size:
@@ -123,7 +141,13 @@ class InputPreparer:
         """Tokenised once per distinct instruction (cached); a truncation is logged once per instruction."""
         if task not in self._token_cache:
             c = self.config
-            text = task if c.task_segment is None else task.split("@")[c.task_segment]
+            segments = task.split("@")
+            if c.task_segment is not None and not -len(segments) <= c.task_segment < len(segments):
+                raise ValueError(
+                    f"task_segment={c.task_segment} is out of range for task {task!r}, which has "
+                    f"{len(segments)} '@'-separated segment(s): use e.g. -1 for the last"
+                )
+            text = task if c.task_segment is None else segments[c.task_segment]
             if not text.strip() and c.default_task:
                 text = c.default_task
             if not text.strip():
@@ -149,6 +173,18 @@ class InputPreparer:
         return self._token_cache[task]
 
 
-def check_finite(name: str, x: Tensor) -> None:
+def float_tensor(name: str, x) -> Tensor:
+    """A finite float tensor as float32 (the model's dtype: float64/16 inputs are cast); else an error."""
+    if not isinstance(x, Tensor):
+        raise ValueError(
+            f"{name} is a {type(x).__name__}, not a torch.Tensor: send observations through the policy's "
+            "preprocessor (lerobot.policies.factory.make_pre_post_processors): it converts and batches them"
+        )
+    if not x.is_floating_point():
+        raise ValueError(
+            f"{name} has dtype {x.dtype}; SimVLA takes float tensors (images as floats in [0, 1]): convert "
+            "it, or go through the policy's preprocessor"
+        )
     if not torch.isfinite(x).all():
         raise ValueError(f"{name} contains NaN or inf; check the sensor data / dataset frames")
+    return x.float()

@@ -31,6 +31,7 @@ from .checkpoint import (
 from .configuration_simvla import SimVLAConfig
 from .cuda_graph import CUDAGraphed
 from .inputs import InputPreparer, ModelInputs
+from .processor_simvla import check_saved_processors
 from .vlm import VLMBackbone, load_backbone, load_tokenizer
 
 
@@ -141,7 +142,7 @@ class SimVLAPolicy(PreTrainedPolicy):
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         """Flow-matching loss; in training, with the freeze schedule and the per-step RNG applied."""
         inputs = self.prepare_inputs(batch)
-        actions, is_pad = self.prepare_inputs.actions(batch)
+        actions, is_pad = self.prepare_inputs.actions(batch, inputs.state.shape[0])
         if not self.training:
             loss = self.model.loss(inputs, actions, is_pad, reduction)
         else:
@@ -161,16 +162,17 @@ class SimVLAPolicy(PreTrainedPolicy):
                 f"cuda_graph=True needs the policy on a CUDA device, but the inputs are on {device}: "
                 "set --policy.device=cuda or leave --policy.cuda_graph off"
             )
+        shape = (inputs.state.shape[0], self.config.chunk_size, self.config.action_dim)
+        if noise is None:
+            noise = torch.randn(shape, device=device, generator=self._noise_source(device))
+        elif not isinstance(noise, Tensor) or tuple(noise.shape) != shape or not noise.is_floating_point():
+            got = f"{tuple(noise.shape)} {noise.dtype}" if isinstance(noise, Tensor) else type(noise).__name__
+            raise ValueError(
+                f"noise is {got}, expected a float tensor of shape {shape} = (batch, chunk_size, "
+                "action_dim): one standard-normal sample per action of the chunk"
+            )
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.config.inference_autocast_bf16):
-            if noise is None:
-                noise = torch.randn(
-                    inputs.state.shape[0],
-                    self.config.chunk_size,
-                    self.config.action_dim,
-                    device=device,
-                    generator=self._noise_source(device),
-                )
-            actions = self.model.sample_actions(inputs, noise.float())
+            actions = self.model.sample_actions(inputs, noise.float().to(device))
         return actions.float()
 
     @torch.no_grad()
@@ -179,6 +181,12 @@ class SimVLAPolicy(PreTrainedPolicy):
         if not self._action_queue:
             chunk = self.predict_action_chunk(batch, noise=noise)[:, : self.config.n_action_steps]
             self._action_queue.extend(chunk.transpose(0, 1))  # n_action_steps × (B, d_a)
+        batch_size = batch[self.config.state_key].shape[0] if self.config.state_key in batch else None
+        if batch_size is not None and batch_size != self._action_queue[0].shape[0]:
+            raise ValueError(
+                f"the batch size changed from {self._action_queue[0].shape[0]} to {batch_size} while actions "
+                "of the previous chunk were queued: call policy.reset() when the set of environments changes"
+            )
         return self._action_queue.popleft()
 
     def split_action(self, action: Tensor) -> dict[str, Tensor]:
@@ -255,6 +263,7 @@ class SimVLAPolicy(PreTrainedPolicy):
             token=token,
         )
         config = config or load_config(path)
+        check_saved_processors(path, config)  # lerobot-eval loads them next, without any check of its own
         policy = cls(config, vlm_dir=vlm_dir_of(path))
         load_weights(policy, path / "model.safetensors", strict=strict)
         policy.to(config.device)

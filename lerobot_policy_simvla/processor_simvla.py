@@ -5,11 +5,13 @@ or evaluated that way produces numbers that mean nothing (users of the authors' 
 from exactly that), so here a normalised feature without usable stats is an error.
 """
 
+import json
 import logging
+from pathlib import Path
 from typing import Any
 
 import torch
-from lerobot.configs import FeatureType, NormalizationMode
+from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature
 from lerobot.processor import (
     NormalizerProcessorStep,
     PolicyAction,
@@ -17,6 +19,9 @@ from lerobot.processor import (
     UnnormalizerProcessorStep,
 )
 from lerobot.processor.factory import make_default_pre_post_processors
+from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME, POLICY_PREPROCESSOR_DEFAULT_NAME
+from safetensors import SafetensorError
+from safetensors.torch import load_file
 
 from .configuration_simvla import SimVLAConfig
 
@@ -29,46 +34,96 @@ REQUIRED_STATS = {
 }
 
 
-def check_stats(config: SimVLAConfig, stats: dict[str, dict[str, Any]] | None) -> None:
-    """Every feature with a non-identity normalization needs finite stats of the right shape; a negative
-    spread is corrupt, and a constant state dimension would blow up at eval (a constant action is fine)."""
-    features = {**config.input_features, **config.output_features}
+def check_stats(
+    features: dict[str, PolicyFeature], norm_map: dict, stats: dict | None, source: str = ""
+) -> None:
+    """Every feature with a non-identity normalization needs finite stats of the feature's shape; a negative
+    spread is corrupt, and a constant state dimension would blow up at eval (a constant action is fine).
+    `source` names where the stats came from (a saved processor file) in the messages."""
+    where = f"{source}: " if source else ""
+    fix = "re-save the processors from the dataset's stats" if source else "recompute the dataset stats"
     for key, ft in features.items():
-        mode = config.normalization_mapping.get(ft.type.value, NormalizationMode.IDENTITY)
+        mode = NormalizationMode(norm_map.get(ft.type.value, NormalizationMode.IDENTITY))
         if mode is NormalizationMode.IDENTITY:
             continue
         names = REQUIRED_STATS[mode]
         entry = (stats or {}).get(key)
         if entry is None or any(n not in entry for n in names):
             raise ValueError(
-                f"normalization stats {names} for {key!r} ({mode.value}) are missing. Train from a LeRobot "
-                "dataset (its meta/stats.json), load a checkpoint whose processors hold them, or set "
+                f"{where}normalization stats {names} for {key!r} ({mode.value}) are missing. Train from a "
+                "LeRobot dataset (its meta/stats.json), load a checkpoint whose processors hold them, or set "
                 f"--policy.normalization_mapping to IDENTITY for {ft.type.value} on purpose"
             )
         lo, hi = (torch.as_tensor(entry[n], dtype=torch.float64) for n in names)
         if lo.shape != ft.shape or hi.shape != ft.shape:
-            raise ValueError(f"stats for {key!r} have shape {tuple(lo.shape)}, the feature has {ft.shape}")
+            raise ValueError(
+                f"{where}stats for {key!r} have shape {tuple(lo.shape)}, the feature has {ft.shape}: {fix}"
+            )
         if not (torch.isfinite(lo).all() and torch.isfinite(hi).all()):
-            raise ValueError(f"stats for {key!r} contain NaN or inf: recompute the dataset stats")
+            raise ValueError(f"{where}stats for {key!r} contain NaN or inf: {fix}")
         spread = hi if mode is NormalizationMode.MEAN_STD else hi - lo
         if (spread < 0).any():
             raise ValueError(
-                f"stats for {key!r} have a negative {'std' if names[1] == 'std' else 'range'} in dims "
-                f"{(spread < 0).nonzero().flatten().tolist()}: the stats are corrupt, recompute them"
+                f"{where}stats for {key!r} have a negative {'std' if names[1] == 'std' else 'range'} in dims "
+                f"{(spread < 0).nonzero().flatten().tolist()}: the stats are corrupt, {fix}"
             )
         constant = (spread == 0).nonzero().flatten().tolist()
         if constant and ft.type is FeatureType.STATE:
             raise ValueError(
-                f"stats for {key!r} have zero spread in dims {constant}: any eval value off the training "
-                "constant would be divided by ~eps. Remove those dims from the state, or use IDENTITY"
+                f"{where}stats for {key!r} have zero spread in dims {constant}: any eval value off the "
+                "training constant would be divided by ~eps. Drop those dims from the state, or use IDENTITY"
             )
         if (
             constant
-        ):  # an action dim that never moved (e.g. a scripted expert's rotation): predicted as the constant
+        ):  # an action dim that never moved (e.g. a scripted expert's rotation): output as the constant
             logger.warning(
                 "action dims %s of %r are constant in the dataset; the policy will output that constant",
                 constant,
                 key,
+            )
+
+
+def check_saved_processors(directory: Path, config: SimVLAConfig) -> None:
+    """The (un)normalizer stats saved in a checkpoint pass the same checks as at training time.
+
+    LeRobot rebuilds saved processors without any policy code (lerobot-eval, `make_pre_post_processors(
+    pretrained_path=...)`), so a broken stats file would silently normalise with the identity; loading the
+    policy from the same directory runs this first.
+    """
+    features = {**config.input_features, **config.output_features}
+    for pipeline in (POLICY_PREPROCESSOR_DEFAULT_NAME, POLICY_POSTPROCESSOR_DEFAULT_NAME):
+        spec_file = Path(directory) / f"{pipeline}.json"
+        if not spec_file.is_file():
+            continue  # weights saved without processors (e.g. policy.save_pretrained alone)
+        try:
+            steps = json.loads(spec_file.read_text())["steps"]
+        except (json.JSONDecodeError, KeyError) as e:
+            raise ValueError(
+                f"{spec_file} is not a processor pipeline file ({e}): re-download or re-save"
+            ) from e
+        for step in steps:
+            if step.get("registry_name") not in ("normalizer_processor", "unnormalizer_processor"):
+                continue
+            stats_file = Path(directory) / str(step.get("state_file"))
+            if not stats_file.is_file():
+                raise FileNotFoundError(f"{stats_file} ({spec_file.name}'s stats) is missing: re-download it")
+            try:
+                flat = load_file(stats_file)
+            except SafetensorError as e:
+                raise ValueError(
+                    f"{stats_file} is truncated or corrupt ({e}): re-download or re-save it"
+                ) from e
+            stats: dict[str, dict] = {}
+            for (
+                name,
+                tensor,
+            ) in flat.items():  # "observation.state.mean" -> stats["observation.state"]["mean"]
+                key, stat = name.rsplit(".", 1)
+                stats.setdefault(key, {})[stat] = tensor
+            saved = step.get("config", {})
+            step_features = {k: features[k] for k in saved.get("features", features) if k in features}
+            check_stats(
+                step_features, saved.get("norm_map", config.normalization_mapping), stats, str(stats_file)
             )
 
 
@@ -79,7 +134,9 @@ def make_simvla_pre_post_processors(
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
     """LeRobot's rename → batch → device → normalize and unnormalize → cpu, at `normalization_eps`."""
-    check_stats(config, dataset_stats)
+    check_stats(
+        {**config.input_features, **config.output_features}, config.normalization_mapping, dataset_stats
+    )
     preprocessor, postprocessor = make_default_pre_post_processors(config, dataset_stats)
     for step in preprocessor.steps + postprocessor.steps:
         if isinstance(step, NormalizerProcessorStep | UnnormalizerProcessorStep):

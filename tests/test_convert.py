@@ -233,3 +233,11 @@ def test_refuses_missing_or_unknown_weights(tmp_path, tiny_smolvlm):
     save_file(missing, str(src / "model.safetensors"))
     with pytest.raises(ValueError, match="head.norm.bias"):
         convert(str(src), str(src / "libero_norm.json"), str(tmp_path / "c"), vlm=str(tiny_smolvlm))
+
+
+def test_refuses_to_write_over_the_authors_checkpoint(tmp_path, tiny_smolvlm):
+    src, _ = upstream_checkpoint(tmp_path / "up", tiny_smolvlm)
+    before = (src / "model.safetensors").read_bytes()
+    with pytest.raises(ValueError, match="is the authors' checkpoint itself"):
+        convert(str(src), str(src / "libero_norm.json"), str(src), vlm=str(tiny_smolvlm))
+    assert (src / "model.safetensors").read_bytes() == before

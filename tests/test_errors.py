@@ -6,7 +6,7 @@ import shutil
 
 import pytest
 import torch
-from conftest import make_batch, make_config
+from conftest import make_batch, make_config, run_cli
 from safetensors.torch import load_file, save_file
 
 from lerobot_policy_simvla import SimVLAConfig, SimVLAPolicy
@@ -60,7 +60,33 @@ BATCH_CASES = {
         r"expected \(B, 8\)",
     ),
     "empty instruction": (lambda b: b | {"task": ["", "  "]}, ValueError, "empty instruction.*default_task"),
-    "no instruction": (lambda b: _drop(b, "task"), KeyError, "task"),
+    "no instruction": (lambda b: _drop(b, "task"), KeyError, "task.*default_task"),
+    "numpy state": (
+        lambda b: b | {"observation.state": b["observation.state"].numpy()},
+        ValueError,
+        "observation.state is a ndarray, not a torch.Tensor.*preprocessor",
+    ),
+    "integer state": (
+        lambda b: b | {"observation.state": b["observation.state"].long()},
+        ValueError,
+        "observation.state has dtype torch.int64",
+    ),
+    "0-255 pixels as floats": (
+        lambda b: b | {"observation.images.image": b["observation.images.image"] * 255},
+        ValueError,
+        r"values in \[.*\], expected \[0, 1\]: divide 0-255 pixels by 255",
+    ),
+    "normalised pixels": (
+        lambda b: b | {"observation.images.image": b["observation.images.image"] - 0.5},
+        ValueError,
+        r"expected \[0, 1\]",
+    ),
+    "image batch": (
+        lambda b: b | {"observation.images.image": b["observation.images.image"][:1]},
+        ValueError,
+        "batch size 1, state has 2",
+    ),
+    "task count": (lambda b: b | {"task": ["one task"] * 3}, ValueError, "3 task strings for a batch of 2"),
 }
 
 
@@ -81,6 +107,71 @@ def test_action_dimension_mismatch_in_training(policy):
         policy.forward(batch | {"action": batch["action"][..., :6]})
     with pytest.raises(ValueError, match="NaN or inf"):
         policy.forward(batch | {"action": batch["action"] * float("inf")})
+    with pytest.raises(ValueError, match=r"shape \(1, 10, 7\), expected \(2, 10, 7\) = \(batch size"):
+        policy.forward(batch | {"action": batch["action"][:1]})
+    with pytest.raises(ValueError, match=r"action_is_pad'\] has shape \(2, 9\), expected \(2, 10\)"):
+        policy.forward(batch | {"action_is_pad": batch["action_is_pad"][:, :9]})
+    with pytest.raises(KeyError, match="no 'action'"):
+        policy.forward(_drop(batch, "action"))
+
+
+def test_float64_actions_train_as_float32(policy):
+    """A float64 chunk (e.g. from numpy) is cast, not refused: the loss is the float32 chunk's."""
+    batch = make_batch()
+    torch.manual_seed(0)
+    loss32, _ = policy.forward(batch)
+    torch.manual_seed(0)
+    loss64, _ = policy.forward(batch | {"action": batch["action"].double()})
+    assert loss64.dtype == torch.float32 and torch.equal(loss32, loss64)
+
+
+def test_caller_noise_of_the_wrong_shape(policy):
+    obs = _drop(_drop(make_batch(), "action"), "action_is_pad")
+    with pytest.raises(
+        ValueError, match=r"noise is \(2, 10, 6\).*expected a float tensor of shape \(2, 10, 7\)"
+    ):
+        policy.predict_action_chunk(obs, noise=torch.randn(2, 10, 6))
+    with pytest.raises(ValueError, match="noise is .*torch.int64"):
+        policy.predict_action_chunk(obs, noise=torch.zeros(2, 10, 7, dtype=torch.long))
+
+
+def test_batch_size_changing_mid_chunk_is_refused(policy):
+    obs = _drop(_drop(make_batch(), "action"), "action_is_pad")
+    policy.reset()
+    policy.select_action(obs)
+    three = {k: (v[:1].expand(3, *v.shape[1:]) if torch.is_tensor(v) else [v[0]] * 3) for k, v in obs.items()}
+    with pytest.raises(ValueError, match="batch size changed from 2 to 3.*reset"):
+        policy.select_action(three)
+    policy.reset()
+    assert policy.select_action(three).shape == (3, 7)
+
+
+def test_default_task_also_applies_when_the_task_key_is_absent(tiny_smolvlm):
+    policy = SimVLAPolicy(make_config(tiny_smolvlm, default_task="push the T")).eval()
+    obs = _drop(_drop(_drop(make_batch(), "action"), "action_is_pad"), "task")
+    ids = policy.prepare_inputs(obs).input_ids
+    assert torch.equal(ids, policy.prepare_inputs(obs | {"task": ["push the T"] * 2}).input_ids)
+
+
+def test_task_segment_out_of_range(tiny_smolvlm):
+    policy = SimVLAPolicy(make_config(tiny_smolvlm, task_segment=2)).eval()
+    with pytest.raises(ValueError, match="task_segment=2 is out of range.*2 '@'-separated segment"):
+        policy.prepare_inputs(make_batch() | {"task": ["中文@english"] * 2})
+
+
+def test_config_errors_reach_the_user_through_lerobot_train(tmp_path):
+    """draccus replaces the message with "Couldn't instantiate class SimVLAConfig"; ours is logged first."""
+    proc = run_cli(
+        "lerobot-train",
+        "--policy.type=simvla",
+        "--policy.head_depth=-1",
+        "--dataset.repo_id=x/y",
+        f"--output_dir={tmp_path / 'out'}",
+        check=False,
+        timeout=300,
+    )
+    assert proc.returncode != 0
+    assert "head_depth=-1 is invalid: expected an int ≥ 1" in proc.stderr
 
 
 def test_rename_map_maps_an_env_camera_onto_the_policy_camera(policy):
@@ -182,6 +273,27 @@ def test_identity_normalization_needs_no_stats_on_purpose(tiny_smolvlm):
         ({"head_size": "medium"}, "head_size"),
         ({"scheduler": "linear"}, "scheduler"),
         ({"context_attends_actions": False, "conditioning": "adaln"}, "context_attends_actions"),
+        ({"head_depth": -1}, r"head_depth=-1 is invalid: expected an int ≥ 1"),
+        ({"head_num_heads": 0}, r"head_num_heads=0 is invalid"),
+        ({"head_hidden_size": 0}, r"head_hidden_size=0 is invalid"),
+        (
+            {"image_std": (0.2, 0.0, 0.2)},
+            r"image_std=\(0.2, 0.0, 0.2\) is invalid: expected 3 finite floats > 0",
+        ),
+        ({"time_beta_alpha": 0.0}, r"time_beta_alpha=0.0 is invalid"),
+        ({"time_beta_alpha": -1.5}, r"time_beta_alpha=-1.5 is invalid"),
+        ({"action_target_offset": -1}, r"action_target_offset=-1 is invalid.*past"),
+        ({"n_obs_steps": 2}, r"n_obs_steps=2 is invalid.*one observation"),
+        ({"tokenizer_max_length": 0}, r"tokenizer_max_length=0 is invalid"),
+        ({"normalization_mapping": {"VISUAL": "IDENTITY", "STATE": "MEAN_STD"}}, r"lacks \['ACTION'\]"),
+        ({"normalization_eps": 0.0}, r"normalization_eps=0.0 is invalid"),
+        ({"head_dropout": 1.0}, r"head_dropout=1.0 is invalid"),
+        ({"head_time_dim": 31}, r"head_time_dim=31 is invalid: expected an even int"),
+        ({"optimizer_betas": (0.9, 1.5)}, r"optimizer_betas=\(0.9, 1.5\) is invalid"),
+        ({"optimizer_lr": 0.0}, r"optimizer_lr=0.0 is invalid"),
+        ({"head_max_len": 10}, r"head_max_len=10 is invalid"),
+        ({"camera_keys": []}, r"camera_keys=\[\] is invalid"),
+        ({"dtype": "float8"}, r"dtype='float8' is invalid"),
     ],
 )
 def test_bad_config(tiny_smolvlm, overrides, message):
@@ -264,3 +376,93 @@ def test_checkpoint_features_that_do_not_match_the_weights(saved):
     config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (6,))}
     with pytest.raises(ValueError, match="shapes"):
         SimVLAPolicy.from_pretrained(saved, config=config)
+
+
+# --- saved processors: checked when the policy loads (lerobot-eval then loads them unchecked) --------
+@pytest.fixture(scope="module")
+def saved_with_processors(policy, tmp_path_factory):
+    path = tmp_path_factory.mktemp("ckpt_pp") / "p"
+    policy.save_pretrained(path)
+    for pipeline in make_simvla_pre_post_processors(policy.config, STATS):
+        pipeline.save_pretrained(path)
+    return path
+
+
+PRE_STATS = "policy_preprocessor_step_3_normalizer_processor.safetensors"
+POST_STATS = "policy_postprocessor_step_0_unnormalizer_processor.safetensors"
+
+
+def _edit_stats(file, fn):
+    def edit(path):
+        save_file(fn(load_file(path / file)), str(path / file))
+
+    return edit
+
+
+def _empty(file):
+    return lambda path: (path / file).write_bytes(b"")
+
+
+PROCESSOR_CASES = {
+    "state stats removed": (
+        _edit_stats(
+            PRE_STATS, lambda sd: {k: v for k, v in sd.items() if not k.startswith("observation.state")}
+        ),
+        "observation.state.*missing",
+    ),
+    "action stats removed": (_edit_stats(POST_STATS, lambda sd: {}), "action.*missing"),
+    "NaN std": (
+        _edit_stats(POST_STATS, lambda sd: sd | {"action.std": sd["action.std"] * float("nan")}),
+        "NaN",
+    ),
+    "zero state std": (
+        _edit_stats(PRE_STATS, lambda sd: sd | {"observation.state.std": torch.zeros(8)}),
+        "zero spread",
+    ),
+    "1-element stats": (
+        _edit_stats(POST_STATS, lambda sd: {"action.mean": torch.zeros(1), "action.std": torch.ones(1)}),
+        r"shape \(1,\), the feature has \(7,\)",
+    ),
+    "wrong dimension": (
+        _edit_stats(PRE_STATS, lambda sd: sd | {"action.mean": torch.zeros(6), "action.std": torch.ones(6)}),
+        r"shape \(6,\)",
+    ),
+    "zero-byte file": (_empty(PRE_STATS), "truncated or corrupt"),
+    "file missing": (lambda path: (path / POST_STATS).unlink(), "is missing"),
+}
+
+
+@pytest.mark.parametrize("case", PROCESSOR_CASES)
+def test_bad_saved_processors_fail_when_the_policy_loads(saved_with_processors, tmp_path, case):
+    edit, message = PROCESSOR_CASES[case]
+    path = corrupted_copy(saved_with_processors, tmp_path, edit)
+    with pytest.raises((ValueError, FileNotFoundError), match=message) as err:
+        SimVLAPolicy.from_pretrained(path)
+    assert "normalizer_processor.safetensors" in str(err.value)  # names the file
+
+
+def test_intact_saved_processors_load(saved_with_processors):
+    SimVLAPolicy.from_pretrained(saved_with_processors)
+
+
+# --- paths ------------------------------------------------------------------------------------------------
+def test_a_local_path_that_does_not_exist_says_so(tmp_path):
+    for path in (tmp_path / "no_such_ckpt", "./outputs/train/typo", "outputs/train/run/checkpoints/last"):
+        with pytest.raises(FileNotFoundError, match="does not exist"):
+            SimVLAPolicy.from_pretrained(path)
+
+
+def test_truncated_config_json(saved, tmp_path):
+    def truncate(path):
+        text = (path / "config.json").read_text()
+        (path / "config.json").write_text(text[: len(text) // 2])
+
+    with pytest.raises(ValueError, match="config.json is not valid JSON"):
+        SimVLAPolicy.from_pretrained(corrupted_copy(saved, tmp_path, truncate))
+
+
+def test_vlm_folder_without_tokenizer_files(saved, tmp_path):
+    with pytest.raises(FileNotFoundError, match="tokenizer_config.json.*tokenizer"):
+        SimVLAPolicy.from_pretrained(
+            corrupted_copy(saved, tmp_path, lambda p: (p / "vlm" / "tokenizer_config.json").unlink())
+        )

@@ -112,6 +112,8 @@ def upstream_stats(norm_json: Path) -> dict[str, dict[str, torch.Tensor]]:
 
 def convert(checkpoint: str, norm_stats: str, out_dir: str, vlm: str = DEFAULT_VLM) -> Path:
     src = resolve_checkpoint_dir(checkpoint)
+    if Path(out_dir).resolve() == src.resolve():
+        raise ValueError(f"--out {out_dir} is the authors' checkpoint itself: choose a new directory")
     config = upstream_config_to_ours(json.loads((src / "config.json").read_text()), vlm)
     stats = upstream_stats(Path(norm_stats))
     policy = SimVLAPolicy(config)  # VLM architecture + tokenizer from `vlm`; weights come from the checkpoint

@@ -66,6 +66,9 @@ class SimVLAConfig(PreTrainedConfig):
     resize_interpolation: str = (
         "bilinear"  # FIX: one mode for train and eval (upstream: bicubic train, bilinear serve)
     )
+    # The authors' LIBERO serving resizes twice, 256 → 224 (client) → image_size (server), PIL bilinear on
+    # uint8 each time; simvla-convert sets 224 so a converted checkpoint sees their pixels. None: one resize.
+    authors_resize_via: int | None = None
     tokenizer_max_length: int = 50  # authors: instructions padded/truncated to 50 tokens
     mask_padding: bool = (
         True  # FIX: mask text pads in the VLM and padded context in the head (upstream: False)
@@ -319,6 +322,7 @@ FIELD_RULES = {
     "image_mean": (_each(3, _real(-math.inf)), "3 finite floats"),
     "image_std": (_each(3, _real(0.0, lo_open=True)), "3 finite floats > 0"),
     "resize_interpolation": (_one_of("bilinear", "bicubic"), "'bilinear' or 'bicubic'"),
+    "authors_resize_via": (_optional(_int(1)), "None or an int ≥ 1 (the intermediate size, e.g. 224)"),
     "tokenizer_max_length": (_int(1), "an int ≥ 1"),
     "head_hidden_size": (_int(1), "an int ≥ 1, or None for the preset's"),
     "head_depth": (_int(1), "an int ≥ 1, or None for the preset's"),

@@ -9,9 +9,11 @@ A bad batch fails here with a message that names the key and the fix, before any
 import logging
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from lerobot.configs import FeatureType
+from PIL import Image
 from torch import Tensor
 
 from .configuration_simvla import SimVLAConfig
@@ -108,7 +110,9 @@ class InputPreparer:
                     f"{cam} has values in [{lo:.3g}, {hi:.3g}], expected [0, 1]: divide 0-255 pixels by 255; "
                     "normalisation happens inside the policy (LeRobot's processors deliver [0, 1])"
                 )
-            if img.shape[-2:] != (size, size):
+            if self.config.authors_resize_via is not None:
+                img = authors_pixel_path(img, self.config.authors_resize_via, size)
+            elif img.shape[-2:] != (size, size):
                 img = F.interpolate(
                     img,
                     size=(size, size),
@@ -171,6 +175,17 @@ class InputPreparer:
                 )
             self._token_cache[task] = (enc["input_ids"][0], enc["attention_mask"][0])
         return self._token_cache[task]
+
+
+def authors_pixel_path(images: Tensor, via: int, size: int) -> Tensor:
+    """(B, 3, H, W) in [0, 1] → (B, 3, size, size) as the authors' LIBERO serving makes it: back to the uint8
+    frame, PIL bilinear to `via`, then to `size` (uint8 in between), exactly, with PIL itself."""
+    out = []
+    for frame in images:
+        u8 = (frame.clamp(0, 1) * 255).round().to(torch.uint8).permute(1, 2, 0).cpu().numpy()
+        pil = Image.fromarray(u8).resize((via, via), Image.BILINEAR).resize((size, size), Image.BILINEAR)
+        out.append(torch.from_numpy(np.asarray(pil).copy()).permute(2, 0, 1))
+    return torch.stack(out).to(images.device, torch.float32) / 255
 
 
 def float_tensor(name: str, x) -> Tensor:

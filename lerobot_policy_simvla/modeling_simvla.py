@@ -9,6 +9,7 @@ receding-horizon action queue, optimizer groups, the training schedule, checkpoi
 """
 
 import contextlib
+import logging
 from collections import deque
 from pathlib import Path
 
@@ -33,6 +34,8 @@ from .cuda_graph import CUDAGraphed
 from .inputs import InputPreparer, ModelInputs
 from .processor_simvla import check_saved_processors
 from .vlm import VLMBackbone, load_backbone, load_tokenizer
+
+logger = logging.getLogger(__name__)
 
 
 class SimVLA(nn.Module):
@@ -122,6 +125,8 @@ class SimVLAPolicy(PreTrainedPolicy):
         # Training forward passes so far: saved with the weights, it drives vlm_freeze_steps and makes the
         # training noise a function of (train_seed, count, rank): a resumed run continues the same trajectory.
         self.register_buffer("training_forward_passes", torch.zeros((), dtype=torch.long))
+        self._trains_outside_freeze: set[str] | None = None  # recorded at the first training forward
+        self._vlm_lr_applied = False  # get_optim_params was called: the optimizer has the VLM group
         self.reset()
 
     # --- LeRobot API ---------------------------------------------------------------------------------
@@ -135,6 +140,7 @@ class SimVLAPolicy(PreTrainedPolicy):
         vlm = [p for p in self.model.vlm.parameters() if p.requires_grad]
         rest = [p for n, p in self.named_parameters() if not n.startswith("model.vlm.") and p.requires_grad]
         groups = [{"params": rest}]
+        self._vlm_lr_applied = True
         if vlm:
             groups.append({"params": vlm, "lr": self.config.optimizer_lr * self.config.vlm_lr_multiplier})
         return groups
@@ -146,6 +152,7 @@ class SimVLAPolicy(PreTrainedPolicy):
         if not self.training:
             loss = self.model.loss(inputs, actions, is_pad, reduction)
         else:
+            self._warn_once_if_the_vlm_lr_group_is_missing()
             self._apply_freeze_schedule()
             with self._step_rng():
                 loss = self.model.loss(inputs, actions, is_pad, reduction)
@@ -214,16 +221,30 @@ class SimVLAPolicy(PreTrainedPolicy):
             self._noise_generator = torch.Generator(device=device).manual_seed(self.config.noise_seed)
         return self._noise_generator
 
+    def _warn_once_if_the_vlm_lr_group_is_missing(self):
+        c = self.config
+        if self._vlm_lr_applied or c.vlm_lr_multiplier == 1.0 or c.freeze_vlm:
+            return
+        logger.warning(
+            "the optimizer was not built from policy.get_optim_params() (lerobot-train does that only with "
+            "--use_policy_training_preset=true), so the VLM trains at the full learning rate, not at "
+            "vlm_lr_multiplier=%s × lr (T6: 1.0 collapses LIBERO to 44 %%)",
+            c.vlm_lr_multiplier,
+        )
+        self._vlm_lr_applied = True  # once
+
     def _apply_freeze_schedule(self):
-        """The authors' warm-up (vlm_freeze_steps): only the action encoder/decoder train for N steps."""
+        """The authors' warm-up (vlm_freeze_steps): only the action encoder/decoder train for N steps. It
+        pauses what trains when training starts and restores exactly that set, so freezing done elsewhere
+        (freeze_vlm, PEFT's frozen base weights) is never undone."""
         if self.config.vlm_freeze_steps <= 0:
             return
-        frozen = bool(self.training_forward_passes < self.config.vlm_freeze_steps)
+        if self._trains_outside_freeze is None:
+            self._trains_outside_freeze = {n for n, p in self.model.named_parameters() if p.requires_grad}
+        in_window = bool(self.training_forward_passes < self.config.vlm_freeze_steps)
         for name, p in self.model.named_parameters():
-            trainable_always = name.startswith(("head.action_encoder.", "head.action_decoder."))
-            p.requires_grad_(
-                trainable_always or (not frozen and not (self.config.freeze_vlm and name.startswith("vlm.")))
-            )
+            encoder_decoder = name.startswith(("head.action_encoder.", "head.action_decoder."))
+            p.requires_grad_(name in self._trains_outside_freeze and (encoder_decoder or not in_window))
 
     # --- save / load -----------------------------------------------------------------------------------
     def _save_pretrained(self, save_directory: Path, state_dict=None) -> None:

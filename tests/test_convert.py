@@ -8,9 +8,11 @@ with plain tensor ops and the Hugging Face VLM called directly: it shares no cod
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from PIL import Image
 from safetensors.torch import save_file
 from transformers import AutoModelForImageTextToText, AutoTokenizer
 
@@ -96,6 +98,12 @@ def upstream_checkpoint(root, vlm_dir, **config_overrides):
     return root, sd
 
 
+def authors_resize(frame):
+    u8 = (frame * 255).round().to(torch.uint8).permute(1, 2, 0).numpy()
+    pil = Image.fromarray(u8).resize((224, 224), Image.BILINEAR).resize((SIZE, SIZE), Image.BILINEAR)
+    return torch.from_numpy(np.array(pil)).permute(2, 0, 1).float() / 255
+
+
 def reference_chunk(sd, vlm_dir, images, state, task, noise):
     """Upstream forward from the documented equations."""
     vlm = AutoModelForImageTextToText.from_pretrained(vlm_dir).eval()
@@ -105,8 +113,8 @@ def reference_chunk(sd, vlm_dir, images, state, task, noise):
     std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
     with torch.no_grad():
         views = []
-        for img in images:  # each (B, 3, h, w) in [0, 1]
-            x = F.interpolate(img, size=(SIZE, SIZE), mode="bilinear", antialias=True, align_corners=False)
+        for img in images:  # each (B, 3, h, w) in [0, 1]: uint8 frames → PIL 224 (client) → PIL SIZE (server)
+            x = torch.stack([authors_resize(frame) for frame in img])
             feats = vlm.model.vision_model(pixel_values=(x - mean) / std).last_hidden_state
             views.append(vlm.model.connector(feats))
         ids = torch.tensor(

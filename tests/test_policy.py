@@ -141,7 +141,38 @@ def test_vlm_freeze_steps_trains_only_action_encoder_decoder_first(tiny_smolvlm)
     )
     policy.zero_grad(set_to_none=True)  # one training step done: the warm-up is over
     policy.forward(make_batch())[0].backward()
-    assert all(p.grad is not None for n, p in policy.named_parameters() if n.startswith("vlm."))
+    vlm = [p for n, p in policy.named_parameters() if n.startswith("model.vlm.")]
+    assert vlm and all(p.grad is not None for p in vlm)
+
+
+def test_the_freeze_schedule_never_unfreezes_what_was_frozen_elsewhere(tiny_smolvlm):
+    """freeze_vlm and weights frozen by hand (as PEFT freezes its base model) stay frozen after the window."""
+    policy = SimVLAPolicy(make_config(tiny_smolvlm, vlm_freeze_steps=1, freeze_vlm=True)).train()
+    frozen_by_hand = policy.model.head.blocks[0].mlp.fc1.weight
+    frozen_by_hand.requires_grad_(False)
+    for _ in range(3):  # inside the window, then twice after it
+        policy.zero_grad(set_to_none=True)
+        policy.forward(make_batch())[0].backward()
+    assert not frozen_by_hand.requires_grad and frozen_by_hand.grad is None
+    assert not any(p.requires_grad for p in policy.model.vlm.parameters())
+    assert policy.model.head.blocks[1].mlp.fc1.weight.grad is not None  # the rest of the head trains again
+
+
+def test_training_without_the_policy_param_groups_warns_about_the_vlm_lr(tiny_smolvlm, caplog):
+    """--use_policy_training_preset=false gives the optimizer policy.parameters(): no VLM ×0.1 group."""
+    import logging
+
+    policy = SimVLAPolicy(make_config(tiny_smolvlm)).train()
+    with caplog.at_level(logging.WARNING):
+        policy.forward(make_batch())
+        policy.forward(make_batch())
+    assert sum("full learning rate" in r.message for r in caplog.records) == 1
+    caplog.clear()
+    other = SimVLAPolicy(make_config(tiny_smolvlm)).train()
+    other.get_optim_params()
+    with caplog.at_level(logging.WARNING):
+        other.forward(make_batch())
+    assert not any("full learning rate" in r.message for r in caplog.records)
 
 
 @pytest.mark.parametrize("conditioning", ["concat", "cross_attention", "adaln"])
@@ -159,18 +190,21 @@ def test_florence2_backbone_trains_one_step(tiny_florence2, conditioning):
     assert any(n.startswith("model.head.") for n in changed)
 
 
-def test_text_padding_is_masked_in_the_vlm(policy, tiny_smolvlm):
-    """With mask_padding (the fix) the fused tokens of real text do not depend on pad positions."""
-    batch = make_batch()
-    inputs = policy.prepare_inputs(batch)
-    images, ids, mask = inputs.images, inputs.input_ids, inputs.text_mask
-    ids2 = ids.clone()
-    ids2[~mask] = 5  # different pad ids
-    z, _ = policy.model.vlm.encode(images, torch.ones(2, 2, dtype=torch.bool), ids, mask)
-    z2, _ = policy.model.vlm.encode(images, torch.ones(2, 2, dtype=torch.bool), ids2, mask)
-    n_img = z.shape[1] - ids.shape[1]
-    real = torch.cat([torch.ones(2, n_img, dtype=torch.bool), mask], 1)
-    assert torch.allclose(z[real], z2[real], atol=1e-5)
+@pytest.mark.parametrize("mask_padding", [True, False])
+def test_text_padding_is_masked_in_a_bidirectional_vlm(tiny_florence2, mask_padding):
+    """Florence-2's encoder is bidirectional, so unmasked pads reach the real tokens; mask_padding (the fix)
+    makes the real tokens independent of the pad ids. (SmolVLM's LM is causal and right-padded: there the
+    real tokens never see the pads, and the fix that matters is the head's key mask.)"""
+    policy = SimVLAPolicy(make_config(tiny_florence2, mask_padding=mask_padding)).eval()
+    inputs = policy.prepare_inputs(make_batch())
+    _, text_mask = policy.prepare_inputs._tokenize(make_batch()["task"], 2, "cpu")
+    ids2 = inputs.input_ids.clone()
+    ids2[~text_mask] = 5  # other pad ids
+    z, _ = policy.model.vlm.encode(inputs.images, inputs.image_mask, inputs.input_ids, inputs.text_mask)
+    z2, _ = policy.model.vlm.encode(inputs.images, inputs.image_mask, ids2, inputs.text_mask)
+    n_img = z.shape[1] - text_mask.shape[1]
+    real = torch.cat([torch.ones(2, n_img, dtype=torch.bool), text_mask], 1)
+    assert torch.allclose(z[real], z2[real], atol=1e-5) == mask_padding
 
 
 def test_processors_normalize_and_unnormalize(policy):
@@ -206,3 +240,27 @@ def test_invalid_views_are_masked_out(policy):
     z2, _ = policy.model.vlm.encode(other, view_mask, ids, mask)
     assert torch.allclose(z[z_mask], z2[z_mask], atol=1e-5)
     assert not z_mask[1, 16:32].any() and z_mask[0, 16:32].all()  # 16 tokens per 64 px view of the tiny VLM
+
+
+def test_authors_pixel_path_is_pils_two_step_resize(tiny_smolvlm):
+    """authors_resize_via=224: 256 → 224 → image_size with PIL bilinear on uint8 frames, bit for bit; the
+    one-step antialiased resize (the default) sees other pixels."""
+    import numpy as np
+    from PIL import Image
+
+    from lerobot_policy_simvla.inputs import authors_pixel_path
+
+    g = torch.Generator().manual_seed(0)
+    frames = torch.randint(0, 256, (2, 3, 256, 256), generator=g, dtype=torch.uint8)
+    ours = authors_pixel_path(frames.float() / 255, 224, 64)
+    for frame, out in zip(frames, ours, strict=True):
+        pil = Image.fromarray(frame.permute(1, 2, 0).numpy()).resize((224, 224), Image.BILINEAR)
+        expected = np.asarray(pil.resize((64, 64), Image.BILINEAR))
+        assert torch.equal(
+            (out * 255).round().to(torch.uint8).permute(1, 2, 0), torch.from_numpy(expected.copy())
+        )
+    batch = make_batch(size=256) | {"observation.images.image": frames.float() / 255}
+    authors = SimVLAPolicy(make_config(tiny_smolvlm, authors_resize_via=224)).prepare_inputs(batch).images
+    plain = SimVLAPolicy(make_config(tiny_smolvlm)).prepare_inputs(batch).images
+    assert authors.shape == plain.shape == (2, 2, 3, 64, 64)
+    assert (authors - plain).abs().max() > 0.05

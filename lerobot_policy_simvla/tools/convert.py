@@ -76,6 +76,7 @@ def upstream_config_to_ours(up: dict, vlm: str, device: str = "cpu") -> SimVLACo
         num_inference_steps=10,
         n_action_steps=5,
         resize_interpolation="bilinear",
+        authors_resize_via=224,  # their LIBERO client resizes to 224, their server to image_size
         action_target_offset=1,
     )
 

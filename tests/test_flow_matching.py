@@ -79,3 +79,19 @@ def test_time_sampler_has_the_distribution_of_lerobots_beta_sampler():
     theirs = sample_time_beta(200_000, "cpu", alpha=1.5, beta=1.0, scale=0.999, offset=0.001)
     q = torch.linspace(0.1, 0.9, 9)
     assert torch.allclose(torch.quantile(ours, q), torch.quantile(theirs, q), atol=0.006)
+
+
+def test_masked_mse_without_a_mask_and_with_a_single_valid_step():
+    g = torch.Generator().manual_seed(0)
+    pred, target = torch.randn(2, 4, 3, generator=g), torch.randn(2, 4, 3, generator=g)
+    assert torch.allclose(fm.masked_mse(pred, target, None), ((pred - target) ** 2).mean())
+    assert torch.allclose(
+        fm.masked_mse(pred, target, None, reduction="none"), ((pred - target) ** 2).mean((1, 2))
+    )
+    one_valid = torch.ones(2, 4, dtype=torch.bool)
+    one_valid[0, 2] = False  # a single valid element in the whole batch (1-d actions)
+    pred, target = pred[..., :1], target[..., :1]
+    expected = ((pred[0, 2] - target[0, 2]) ** 2).mean()
+    assert torch.allclose(fm.masked_mse(pred, target, one_valid), expected)
+    per_sample = fm.masked_mse(pred, target, one_valid, reduction="none")
+    assert torch.allclose(per_sample[0], expected) and per_sample[1] == 0  # all padded: 0, not NaN

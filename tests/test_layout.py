@@ -81,3 +81,13 @@ def test_ruff_check_and_format_pass():
     for args in (["check", "."], ["format", "--check", "."]):
         proc = subprocess.run([sys.executable, "-m", "ruff", *args], cwd=root, capture_output=True, text=True)
         assert proc.returncode == 0, f"ruff {' '.join(args)}:\n{proc.stdout[-3000:]}{proc.stderr[-2000:]}"
+
+
+def test_reliability_doc_lists_every_case():
+    """docs/reliability.md lists each bad input of the suite's case tables, with its message."""
+    import test_errors
+
+    doc = (PACKAGE.parent / "docs" / "reliability.md").read_text()
+    tables = (test_errors.BATCH_CASES, test_errors.PROCESSOR_CASES, test_errors.CHECKPOINT_CASES)
+    missing = [case for table in tables for case in table if f"| {case} |" not in doc]
+    assert not missing, f"docs/reliability.md lacks {missing}"

@@ -1,0 +1,188 @@
+"""The paper contract: every default of the recipe, with its source, asserted where it is used.
+
+Each row of DEFAULTS is checked twice: as the config's default, and (below) in the object the default
+builds: the optimizer's groups and betas, the head built from the preset, the time sampler's arguments,
+the number of Euler steps taken, the processors' modes. Changing a default without changing this table
+fails here, and so does a default that is read wrongly where it is used.
+"""
+
+import torch
+from conftest import make_batch, make_config
+from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature
+
+from lerobot_policy_simvla import SimVLAConfig, SimVLAPolicy, make_simvla_pre_post_processors
+from lerobot_policy_simvla.action_head import ActionHead, Block
+from lerobot_policy_simvla.inputs import InputPreparer
+
+# field: (paper default, source: §/Table of the paper, or "authors" where only their code says it)
+DEFAULTS = {
+    "chunk_size": (10, "Table 6 default, Table 7 LIBERO H"),
+    "n_action_steps": (5, "§3.3 receding horizon; authors: 5 of 10 on LIBERO"),
+    "vlm_model_name": ("HuggingFaceTB/SmolVLM-500M-Instruct", "Table 6 default backbone"),
+    "freeze_vlm": (False, "§3.1: the VLM is fine-tuned"),
+    "image_size": (384, "authors: 36 tokens per view"),
+    "image_mean": ((0.485, 0.456, 0.406), "authors: ImageNet statistics"),
+    "image_std": ((0.229, 0.224, 0.225), "authors: ImageNet statistics"),
+    "resize_interpolation": ("bilinear", "FIX: one mode for train and eval"),
+    "authors_resize_via": (None, "FIX: one resize (the converter sets the authors' 224)"),
+    "tokenizer_max_length": (50, "authors"),
+    "mask_padding": (True, "FIX: the authors attend to pads"),
+    "head_size": ("large", "Table 6 default (1024, 24, 16)"),
+    "head_hidden_size": (1024, "Table 6 large head"),
+    "head_depth": (24, "Table 6 large head"),
+    "head_num_heads": (16, "Table 6 large head"),
+    "head_mlp_ratio": (4.0, "authors"),
+    "head_dropout": (0.1, "authors"),
+    "head_time_dim": (32, "authors"),
+    "head_max_len": (512, "authors"),
+    "conditioning": ("concat", "Table 6 default, §3.2"),
+    "context_attends_actions": (True, "§3.2: pure self-attention over all tokens"),
+    "num_inference_steps": (10, "authors; §3.1 a few Euler steps"),
+    "time_beta_alpha": (1.5, "authors (π0): t ~ Beta(1.5, 1)"),
+    "time_min": (0.001, "authors: t·0.999 + 0.001"),
+    "action_target_offset": (0, "FIX: the authors shift targets by 1"),
+    "normalization_eps": (1e-8, "LeRobot's (authors 1e-6, set by the converter)"),
+    "optimizer_lr": (2e-4, "Table 6, Table 7"),
+    "vlm_lr_multiplier": (0.1, "Table 6, Table 7"),
+    "optimizer_betas": ((0.9, 0.95), "Table 7"),
+    "optimizer_eps": (1e-8, "authors"),
+    "optimizer_weight_decay": (0.0, "Table 7"),
+    "optimizer_grad_clip_norm": (1.0, "authors"),
+    "scheduler": ("none", "Table 6, Table 7"),
+    "scheduler_warmup_steps": (0, "Table 6, Table 7"),
+    "vlm_freeze_steps": (0, "Table 7: no warm-up (the authors' code has an optional 1000)"),
+    "dtype": ("bfloat16", "Table 7"),
+}
+NORMALIZATION = {
+    "VISUAL": NormalizationMode.IDENTITY,
+    "STATE": NormalizationMode.MEAN_STD,
+    "ACTION": NormalizationMode.MEAN_STD,
+}  # Table 6: action/state normalization on (per dimension)
+
+
+def test_every_default_is_the_papers():
+    config = SimVLAConfig()
+    for field, (default, source) in DEFAULTS.items():
+        assert getattr(config, field) == default, (
+            f"{field}: {getattr(config, field)!r} != {default!r} ({source})"
+        )
+    assert config.normalization_mapping == NORMALIZATION
+    assert config.n_obs_steps == 1  # §3.1: one observation o_t
+
+
+def test_the_preset_builds_the_large_head_of_table_6():
+    config = SimVLAConfig()
+    with torch.device("meta"):
+        head = ActionHead(
+            action_dim=7,
+            state_dim=8,
+            context_dim=960,
+            chunk_size=config.chunk_size,
+            hidden_size=config.head_hidden_size,
+            depth=config.head_depth,
+            num_heads=config.head_num_heads,
+            mlp_ratio=config.head_mlp_ratio,
+            dropout=config.head_dropout,
+            time_dim=config.head_time_dim,
+            max_len=config.head_max_len,
+        )
+    assert sum(p.numel() for p in head.parameters()) == 303_876_103
+    assert len(head.blocks) == 24 and head.blocks[0].attn.num_heads == 16
+    assert head.blocks[0].mlp.fc1.out_features == 4 * 1024 and head.pos_emb.shape == (1, 512, 1024)
+    assert head.action_encoder.in_features == 7 + 8 + 32  # [x_t | proprio | 32-d time embedding]
+    small = SimVLAConfig(head_size="small")
+    assert (small.head_hidden_size, small.head_depth, small.head_num_heads) == (768, 12, 12)
+
+
+def policy_with_defaults(vlm_dir):
+    """The defaults above, except what the tiny test VLM cannot take (its width and 64 px views)."""
+    keep = {k: v for k, (v, _) in DEFAULTS.items() if k not in ("vlm_model_name", "image_size")}
+    keep |= {"head_hidden_size": 32, "head_depth": 2, "head_num_heads": 4}  # tiny, same code path
+    return SimVLAPolicy(make_config(vlm_dir, **keep))
+
+
+def test_the_optimizer_and_schedule_built_from_the_defaults(tiny_smolvlm):
+    policy = policy_with_defaults(tiny_smolvlm)
+    preset = policy.config.get_optimizer_preset()
+    assert (preset.lr, preset.betas, preset.eps, preset.weight_decay, preset.grad_clip_norm) == (
+        2e-4,
+        (0.9, 0.95),
+        1e-8,
+        0.0,
+        1.0,
+    )
+    assert policy.config.get_scheduler_preset() is None  # no warm-up, no scheduler
+    optimizer = preset.build(policy.get_optim_params())
+    head_group, vlm_group = optimizer.param_groups
+    assert type(optimizer).__name__ == "AdamW" and head_group["betas"] == (0.9, 0.95)
+    assert head_group["lr"] == 2e-4 and vlm_group["lr"] == 2e-4 * 0.1 and head_group["weight_decay"] == 0.0
+    vlm = {id(p) for p in policy.model.vlm.parameters()}
+    assert {id(p) for p in vlm_group["params"]} == vlm  # the whole VLM is fine-tuned at × 0.1
+
+
+def test_the_time_sampler_and_targets_used_by_the_loss(tiny_smolvlm, monkeypatch):
+    from lerobot_policy_simvla import flow_matching as fm
+
+    policy = policy_with_defaults(tiny_smolvlm).train()
+    calls = []
+    original = fm.sample_time
+    monkeypatch.setattr(fm, "sample_time", lambda *a, **k: calls.append(k) or original(*a, **k))
+    policy.forward(make_batch())
+    assert calls and calls[0]["alpha"] == 1.5 and calls[0]["t_min"] == 0.001
+    assert policy.config.action_delta_indices == list(range(10))  # targets a[t … t+9]
+
+
+def test_euler_steps_receding_horizon_and_inputs_built_from_the_defaults(tiny_smolvlm):
+    policy = policy_with_defaults(tiny_smolvlm).eval()
+    calls = []
+    policy.model.head.action_encoder.register_forward_hook(lambda *a: calls.append(1))
+    obs = {k: v for k, v in make_batch().items() if not k.startswith("action")}
+    policy.reset()
+    for _ in range(5):
+        policy.select_action(obs)
+    assert len(calls) == 10  # one chunk: 10 Euler steps, then 5 actions from the queue
+    policy.select_action(obs)
+    assert len(calls) == 20  # the 6th action re-plans
+    inputs = policy.prepare_inputs(obs)
+    assert inputs.input_ids.shape == (2, 50) and inputs.text_mask is not None  # 50 tokens, pads masked
+    assert all(
+        isinstance(b, Block) and not hasattr(b, "cross_attn") for b in policy.model.head.blocks
+    )  # concat
+    assert policy.model.head.context_attends_actions
+    dropouts = {m.p for m in policy.model.head.modules() if isinstance(m, torch.nn.Dropout)}
+    assert dropouts == {0.1} and policy.model.head.blocks[0].attn.dropout == 0.1
+    assert all(p.requires_grad for p in policy.model.vlm.parameters())  # not frozen
+
+
+def test_images_are_resized_to_384_bilinear_and_imagenet_normalised(tiny_smolvlm):
+    from transformers import AutoTokenizer
+
+    features = {
+        "observation.images.image": PolicyFeature(FeatureType.VISUAL, (3, 256, 256)),
+        "observation.state": PolicyFeature(FeatureType.STATE, (8,)),
+    }
+    config = SimVLAConfig(
+        input_features=features, output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))}
+    )
+    prepare = InputPreparer(config, AutoTokenizer.from_pretrained(tiny_smolvlm))
+    image = torch.rand(1, 3, 256, 256, generator=torch.Generator().manual_seed(0))
+    images = prepare(
+        {"observation.images.image": image, "observation.state": torch.zeros(1, 8), "task": ["pick"]}
+    ).images
+    resized = torch.nn.functional.interpolate(image, size=(384, 384), mode="bilinear", antialias=True)
+    mean = torch.tensor((0.485, 0.456, 0.406)).view(1, 3, 1, 1)
+    std = torch.tensor((0.229, 0.224, 0.225)).view(1, 3, 1, 1)
+    assert images.shape == (1, 1, 3, 384, 384)
+    assert torch.allclose(images[:, 0], (resized - mean) / std, atol=1e-6)
+
+
+def test_processors_built_from_the_defaults(tiny_smolvlm):
+    policy = policy_with_defaults(tiny_smolvlm)
+    stats = {
+        "observation.state": {"mean": torch.zeros(8), "std": torch.ones(8)},
+        "action": {"mean": torch.zeros(7), "std": torch.ones(7)},
+    }
+    pre, post = make_simvla_pre_post_processors(policy.config, stats)
+    normalizer, unnormalizer = pre.steps[-1], post.steps[0]
+    assert normalizer.norm_map == NORMALIZATION and unnormalizer.norm_map == NORMALIZATION
+    assert normalizer.eps == unnormalizer.eps == 1e-8

@@ -1,5 +1,5 @@
 """Offline quick-start: scripted LIBERO demos → a small SimVLA trained with lerobot-train →
-lerobot-eval in LIBERO.
+lerobot-eval in LIBERO, for the trained policy and for the same policy untrained (same episodes).
 
     python examples/libero_quickstart.py                 # the default run (about 21 min on a 2-core CPU)
     # smoke test:
@@ -7,9 +7,10 @@ lerobot-eval in LIBERO.
     # any --policy.* flag:
     python examples/libero_quickstart.py --out outputs/qs_prefix --policy.context_attends_actions=false
 
-Everything lands in --out: dataset/, tiny_vlm/, train/ (checkpoints), eval/ (videos, eval_info.json) and
-summary.json. Without internet the VLM is a random-init SmolVLM of the real architecture at tiny width
-(pass --vlm HuggingFaceTB/SmolVLM-500M-Instruct --load-vlm-weights on a machine that can download it).
+Everything lands in --out: dataset/, tiny_vlm/, train/ (checkpoints), untrained/ (the same checkpoint with
+freshly initialised weights), eval/ and eval_untrained/ (videos, eval_info.json) and summary.json.
+Without internet the VLM is a random-init SmolVLM of the real architecture at tiny width (pass
+--vlm HuggingFaceTB/SmolVLM-500M-Instruct --load-vlm-weights on a machine that can download it).
 """
 
 import argparse
@@ -41,6 +42,23 @@ def run(cmd: list[str], log: Path) -> None:
     if proc.wait():
         tail = "".join(log.read_text().splitlines(keepends=True)[-30:])
         sys.exit(f"{tail}\n{cmd[0]} failed (exit {proc.returncode}); full log: {log}")
+
+
+def untrained_copy(trained: Path, dst: Path) -> Path:
+    """The trained checkpoint (config, vlm/, processors with the same stats) with freshly initialised weights:
+    the baseline that shows what training added. The VLM starts as `--vlm` gives it (random here, or the
+    pretrained weights with --load-vlm-weights)."""
+    import shutil
+
+    import torch
+
+    from lerobot_policy_simvla import SimVLAPolicy
+    from lerobot_policy_simvla.checkpoint import load_config
+
+    shutil.copytree(trained, dst, dirs_exist_ok=True)
+    torch.manual_seed(0)
+    SimVLAPolicy(load_config(trained)).save_pretrained(dst)
+    return dst
 
 
 def main(argv=None) -> dict:
@@ -132,42 +150,49 @@ def main(argv=None) -> dict:
         )
     times["train_s"] = round(time.monotonic() - t)
 
-    t = stage(f"3/3 evaluate with lerobot-eval in LIBERO ({args.eval_episodes} episodes)")
-    evaluation = out / "eval"
-    run(
-        [
-            str(BIN / "lerobot-eval"),
-            f"--policy.path={train}/checkpoints/last/pretrained_model",
-            "--env.type=libero",
-            "--env.task=libero_spatial",
-            "--env.task_ids=[0]",
-            f"--env.observation_height={IMAGE}",
-            f"--env.observation_width={IMAGE}",
-            f"--env.episode_length={args.episode_length}",
-            f"--eval.n_episodes={args.eval_episodes}",
-            "--eval.batch_size=1",
-            "--eval.use_async_envs=false",
-            f"--output_dir={evaluation}",
-        ],
-        out / "eval.log",
-    )
-    times["eval_s"] = round(time.monotonic() - t)
+    trained = train / "checkpoints" / "last" / "pretrained_model"
+    untrained = untrained_copy(trained, out / "untrained")
+    results = {}
+    for i, (name, checkpoint) in enumerate([("trained", trained), ("untrained", untrained)]):
+        t = stage(f"{3 + i}/4 evaluate the {name} policy with lerobot-eval ({args.eval_episodes} episodes)")
+        evaluation = out / ("eval" if name == "trained" else "eval_untrained")
+        run(
+            [
+                str(BIN / "lerobot-eval"),
+                f"--policy.path={checkpoint}",
+                "--env.type=libero",
+                "--env.task=libero_spatial",
+                "--env.task_ids=[0]",
+                f"--env.observation_height={IMAGE}",
+                f"--env.observation_width={IMAGE}",
+                f"--env.episode_length={args.episode_length}",
+                f"--eval.n_episodes={args.eval_episodes}",
+                "--eval.batch_size=1",
+                "--eval.use_async_envs=false",
+                "--seed=1000",  # the same episodes (init states and noise) for both policies
+                f"--output_dir={evaluation}",
+            ],
+            out / f"eval_{name}.log",
+        )
+        times[f"eval_{name}_s"] = round(time.monotonic() - t)
+        results[name] = json.loads((evaluation / "eval_info.json").read_text())["overall"]
 
-    overall = json.loads((evaluation / "eval_info.json").read_text())["overall"]
     summary = {
-        "success_rate_pct": overall["pc_success"],
-        "eval_episodes": overall["n_episodes"],
+        "success_rate_pct": results["trained"]["pc_success"],
+        "untrained_success_rate_pct": results["untrained"]["pc_success"],
+        "eval_episodes": results["trained"]["n_episodes"],
         **times,
         "dataset": str(dataset),
-        "checkpoint": str(train / "checkpoints" / "last" / "pretrained_model"),
-        "eval_info": str(evaluation / "eval_info.json"),
+        "checkpoint": str(trained),
+        "eval_info": str(out / "eval" / "eval_info.json"),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print(
-        f"\nSimVLA on libero_spatial task 0: {overall['pc_success']:.0f}% success "
-        f"over {overall['n_episodes']} "
-        f"episodes | record {times['record_s']}s, train {times['train_s']}s, eval {times['eval_s']}s\n"
-        f"artifacts in {out}"
+        f"\nSimVLA on libero_spatial task 0, {summary['eval_episodes']} episodes: trained "
+        f"{summary['success_rate_pct']:.0f}% success, "
+        f"untrained {summary['untrained_success_rate_pct']:.0f}% | "
+        f"record {times['record_s']}s, train {times['train_s']}s, eval {times['eval_trained_s']}s + "
+        f"{times['eval_untrained_s']}s\nartifacts in {out}"
     )
     return summary
 

@@ -18,6 +18,8 @@ from importlib.util import find_spec
 from pathlib import Path
 
 import pytest
+import torch
+from safetensors.torch import load_file
 
 from lerobot_policy_simvla.dataset_tools.libero import offline
 from lerobot_policy_simvla.dataset_tools.libero.offline import LiberoSetupError, prepare_offline_libero
@@ -356,10 +358,19 @@ def test_quickstart_stages_at_ci_size(sandbox, tmp_path):
         timeout=900,
     )
     summary = json.loads((out / "summary.json").read_text())
-    assert {"record_s", "train_s", "eval_s", "success_rate_pct"} <= set(summary)
+    assert {"record_s", "train_s", "eval_trained_s", "eval_untrained_s", "success_rate_pct"} <= set(summary)
+    untrained = json.loads((out / "eval_untrained" / "eval_info.json").read_text())["overall"]
+    assert untrained["n_episodes"] == 1 and summary["untrained_success_rate_pct"] == untrained["pc_success"]
+    trained_weights = load_file(Path(summary["checkpoint"]) / "model.safetensors")
+    untrained_weights = load_file(out / "untrained" / "model.safetensors")
+    assert trained_weights.keys() == untrained_weights.keys()
+    assert not torch.equal(
+        trained_weights["model.head.action_decoder.weight"],
+        untrained_weights["model.head.action_decoder.weight"],
+    )
     assert (out / "dataset" / "meta" / "info.json").is_file()
     assert (Path(summary["checkpoint"]) / "model.safetensors").is_file()
     overall = json.loads(Path(summary["eval_info"]).read_text())["overall"]
     assert set(overall) >= EVAL_INFO_FIELDS and overall["n_episodes"] == 1
     assert list((out / "eval" / "videos").rglob("*.mp4"))
-    assert "% success over 1 episodes" in proc.stdout
+    assert "1 episodes: trained" in proc.stdout and "% success, untrained" in proc.stdout

@@ -112,9 +112,8 @@ class SimVLAPolicy(PreTrainedPolicy):
         `dataset_meta` (passed by lerobot-train): a merged dataset's key layout is recorded in the config."""
         super().__init__(config)
         if dataset_meta is not None and config.action_layout is None:
-            layouts = read_layouts(
-                dataset_meta.root
-            )  # None unless the dataset was merged by simvla-merge-keys
+            # None unless the dataset was merged by simvla-merge-keys
+            layouts = read_layouts(dataset_meta.root)
             config.action_layout = [list(kd) for kd in layouts["action"]] if layouts else None
         config.validate_features()
         source = vlm_dir or config.vlm_model_name

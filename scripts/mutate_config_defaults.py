@@ -55,10 +55,12 @@ def fields(source: str):
 def main() -> int:
     original = SOURCE.read_text()
     lines = original.splitlines(keepends=True)
-    results = {}
+    results, not_literal = {}, []
     try:
         for name, value in fields(original):
             new = mutated(value)
+            if new is None:
+                not_literal.append(name)  # a module constant or a default_factory: see the contract test
             if name in SKIP or new is None:
                 continue
             row, start, end = value.lineno - 1, value.col_offset, value.end_col_offset
@@ -72,7 +74,10 @@ def main() -> int:
     finally:
         SOURCE.write_text(original)
     killed = sum(r == "killed" for r in results.values())
-    print(f"\nconfig defaults: {killed}/{len(results)} mutants killed; skipped (documented): {sorted(SKIP)}")
+    print(
+        f"\nconfig defaults: {killed}/{len(results)} mutants killed; skipped (documented): {sorted(SKIP)}; "
+        f"not literals (pinned by tests/test_paper_contract.py): {not_literal}"
+    )
     return 0 if killed == len(results) else 1
 
 

@@ -50,8 +50,16 @@ DEFAULTS = {
     "optimizer_grad_clip_norm": (1.0, "authors"),
     "scheduler": ("none", "Table 6, Table 7"),
     "scheduler_warmup_steps": (0, "Table 6, Table 7"),
+    "scheduler_decay_steps": (150_000, "Table 7 training steps (used by the cosine ablation only)"),
+    "scheduler_decay_lr": (0.0, "cosine ablation: decays to 0"),
     "vlm_freeze_steps": (0, "Table 7: no warm-up (the authors' code has an optional 1000)"),
     "dtype": ("bfloat16", "Table 7"),
+    # the fast paths are opt-in: the plain path is the reference the paper's numbers come from
+    "inference_autocast_bf16": (False, "fp32 at serving, as the authors"),
+    "compile_head": (False, "plain eager head"),
+    "cuda_graph": (False, "plain eager head"),
+    "gradient_checkpointing": (False, "plain backward"),
+    "optimizer_fused": (False, "torch's default AdamW kernel"),
 }
 NORMALIZATION = {
     "VISUAL": NormalizationMode.IDENTITY,
@@ -95,10 +103,9 @@ def test_the_preset_builds_the_large_head_of_table_6():
 
 
 def policy_with_defaults(vlm_dir):
-    """The defaults above, except what the tiny test VLM cannot take (its width and 64 px views)."""
-    keep = {k: v for k, (v, _) in DEFAULTS.items() if k not in ("vlm_model_name", "image_size")}
-    keep |= {"head_hidden_size": 32, "head_depth": 2, "head_num_heads": 4}  # tiny, same code path
-    return SimVLAPolicy(make_config(vlm_dir, **keep))
+    """The class defaults, except what the tiny test VLM cannot take (conftest.make_config: its 64 px views,
+    a tiny head on the same code path, the features)."""
+    return SimVLAPolicy(make_config(vlm_dir))
 
 
 def test_the_optimizer_and_schedule_built_from_the_defaults(tiny_smolvlm):
@@ -112,6 +119,14 @@ def test_the_optimizer_and_schedule_built_from_the_defaults(tiny_smolvlm):
         1.0,
     )
     assert policy.config.get_scheduler_preset() is None  # no warm-up, no scheduler
+    assert type(preset).__name__ == "AdamWConfig" and "fused" not in vars(preset)  # not the fused kernel
+    cosine = SimVLAConfig(scheduler="cosine").get_scheduler_preset()  # the Table 6 ablation
+    assert (cosine.num_warmup_steps, cosine.num_decay_steps, cosine.peak_lr, cosine.decay_lr) == (
+        0,
+        150_000,
+        2e-4,
+        0.0,
+    )
     optimizer = preset.build(policy.get_optim_params())
     head_group, vlm_group = optimizer.param_groups
     assert type(optimizer).__name__ == "AdamW" and head_group["betas"] == (0.9, 0.95)
@@ -152,6 +167,15 @@ def test_euler_steps_receding_horizon_and_inputs_built_from_the_defaults(tiny_sm
     dropouts = {m.p for m in policy.model.head.modules() if isinstance(m, torch.nn.Dropout)}
     assert dropouts == {0.1} and policy.model.head.blocks[0].attn.dropout == 0.1
     assert all(p.requires_grad for p in policy.model.vlm.parameters())  # not frozen
+    assert policy.model.inference_velocity == policy.model.head.velocity  # not compiled, no CUDA graph
+    assert not policy.model.head.gradient_checkpointing
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=False):
+        policy.reset()
+        seen = []
+        hook = policy.model.head.action_decoder.register_forward_hook(lambda m, i, o: seen.append(o.dtype))
+        policy.predict_action_chunk(obs)
+        hook.remove()
+    assert set(seen) == {torch.float32}  # no bf16 autocast at inference
 
 
 def test_images_are_resized_to_384_bilinear_and_imagenet_normalised(tiny_smolvlm):

@@ -38,6 +38,25 @@ from .vlm import VLMBackbone, load_backbone, load_tokenizer
 logger = logging.getLogger(__name__)
 
 
+def head_from_config(config: SimVLAConfig, context_dim: int) -> ActionHead:
+    """The action head the config describes, reading Z_t of width `context_dim`."""
+    return ActionHead(
+        action_dim=config.action_dim,
+        state_dim=config.state_dim,
+        context_dim=context_dim,
+        chunk_size=config.chunk_size,
+        hidden_size=config.head_hidden_size,
+        depth=config.head_depth,
+        num_heads=config.head_num_heads,
+        mlp_ratio=config.head_mlp_ratio,
+        dropout=config.head_dropout,
+        time_dim=config.head_time_dim,
+        max_len=config.head_max_len,
+        conditioning=config.conditioning,
+        context_attends_actions=config.context_attends_actions,
+    )
+
+
 class SimVLA(nn.Module):
     """VLM encoder E_φ + action head v_θ, trained by flow matching (§3.1) and sampled with Euler steps."""
 
@@ -45,21 +64,7 @@ class SimVLA(nn.Module):
         super().__init__()
         self.config = config
         self.vlm = vlm
-        self.head = ActionHead(
-            action_dim=config.action_dim,
-            state_dim=config.state_dim,
-            context_dim=vlm.hidden_size,
-            chunk_size=config.chunk_size,
-            hidden_size=config.head_hidden_size,
-            depth=config.head_depth,
-            num_heads=config.head_num_heads,
-            mlp_ratio=config.head_mlp_ratio,
-            dropout=config.head_dropout,
-            time_dim=config.head_time_dim,
-            max_len=config.head_max_len,
-            conditioning=config.conditioning,
-            context_attends_actions=config.context_attends_actions,
-        )
+        self.head = head_from_config(config, context_dim=vlm.hidden_size)
         if config.freeze_vlm:
             vlm.requires_grad_(False)
         if config.gradient_checkpointing:

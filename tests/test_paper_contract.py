@@ -11,8 +11,9 @@ from conftest import make_batch, make_config
 from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature
 
 from lerobot_policy_simvla import SimVLAConfig, SimVLAPolicy, make_simvla_pre_post_processors
-from lerobot_policy_simvla.action_head import ActionHead, Block
+from lerobot_policy_simvla.action_head import Block
 from lerobot_policy_simvla.inputs import InputPreparer
+from lerobot_policy_simvla.modeling_simvla import head_from_config
 
 # field: (paper default, source: §/Table of the paper, or "authors" where only their code says it)
 DEFAULTS = {
@@ -79,21 +80,15 @@ def test_every_default_is_the_papers():
 
 
 def test_the_preset_builds_the_large_head_of_table_6():
-    config = SimVLAConfig()
+    config = SimVLAConfig(  # LIBERO's 8-d state and 7-d action
+        input_features={
+            "observation.images.image": PolicyFeature(FeatureType.VISUAL, (3, 256, 256)),
+            "observation.state": PolicyFeature(FeatureType.STATE, (8,)),
+        },
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
+    )
     with torch.device("meta"):
-        head = ActionHead(
-            action_dim=7,
-            state_dim=8,
-            context_dim=960,
-            chunk_size=config.chunk_size,
-            hidden_size=config.head_hidden_size,
-            depth=config.head_depth,
-            num_heads=config.head_num_heads,
-            mlp_ratio=config.head_mlp_ratio,
-            dropout=config.head_dropout,
-            time_dim=config.head_time_dim,
-            max_len=config.head_max_len,
-        )
+        head = head_from_config(config, context_dim=960)  # SmolVLM-500M's width
     assert sum(p.numel() for p in head.parameters()) == 303_876_103
     assert len(head.blocks) == 24 and head.blocks[0].attn.num_heads == 16
     assert head.blocks[0].mlp.fc1.out_features == 4 * 1024 and head.pos_emb.shape == (1, 512, 1024)

@@ -73,14 +73,26 @@ def check_stats(
                 f"{where}stats for {key!r} have zero spread in dims {constant}: any eval value off the "
                 "training constant would be divided by ~eps. Drop those dims from the state, or use IDENTITY"
             )
-        if (
-            constant
-        ):  # an action dim that never moved (e.g. a scripted expert's rotation): output as the constant
+        if constant:
+            # an action dim that never moved (e.g. a scripted expert's rotation): output as the constant
             logger.warning(
                 "action dims %s of %r are constant in the dataset; the policy will output that constant",
                 constant,
                 key,
             )
+
+
+def load_stats_file(file: Path) -> dict[str, dict]:
+    """A saved (un)normalizer state file as {feature: {stat: tensor}} (it stores "observation.state.mean")."""
+    try:
+        flat = load_file(file)
+    except SafetensorError as e:
+        raise ValueError(f"{file} is truncated or corrupt ({e}): re-download or re-save it") from e
+    stats: dict[str, dict] = {}
+    for name, tensor in flat.items():
+        key, stat = name.rsplit(".", 1)
+        stats.setdefault(key, {})[stat] = tensor
+    return stats
 
 
 def check_saved_processors(directory: Path, config: SimVLAConfig) -> None:
@@ -107,19 +119,7 @@ def check_saved_processors(directory: Path, config: SimVLAConfig) -> None:
             stats_file = Path(directory) / str(step.get("state_file"))
             if not stats_file.is_file():
                 raise FileNotFoundError(f"{stats_file} ({spec_file.name}'s stats) is missing: re-download it")
-            try:
-                flat = load_file(stats_file)
-            except SafetensorError as e:
-                raise ValueError(
-                    f"{stats_file} is truncated or corrupt ({e}): re-download or re-save it"
-                ) from e
-            stats: dict[str, dict] = {}
-            for (
-                name,
-                tensor,
-            ) in flat.items():  # "observation.state.mean" -> stats["observation.state"]["mean"]
-                key, stat = name.rsplit(".", 1)
-                stats.setdefault(key, {})[stat] = tensor
+            stats = load_stats_file(stats_file)
             saved = step.get("config", {})
             step_features = {k: features[k] for k in saved.get("features", features) if k in features}
             check_stats(

@@ -44,14 +44,11 @@ def test_processors_rebuilt_from_the_config_equal_the_saved_ones(tmp_path):
     import json
 
     from lerobot_policy_simvla import make_simvla_pre_post_processors
+    from lerobot_policy_simvla.processor_simvla import load_stats_file
 
     path = FIXTURES / "concat"
     config = SimVLAPolicy.from_pretrained(path).config
-    normalizer = load_file(path / "policy_preprocessor_step_3_normalizer_processor.safetensors")
-    stats = {}
-    for name, tensor in normalizer.items():  # flat "key.stat" names
-        key, stat = name.rsplit(".", 1)
-        stats.setdefault(key, {})[stat] = tensor
+    stats = load_stats_file(path / "policy_preprocessor_step_3_normalizer_processor.safetensors")
     for pipeline in make_simvla_pre_post_processors(config, stats):
         pipeline.save_pretrained(tmp_path)
     for saved in path.glob("policy_*"):

@@ -198,9 +198,7 @@ class DatasetReplayEnv(gym.Env):
 
     @staticmethod
     def _to_hwc_uint8(image) -> np.ndarray:
-        if (
-            image.is_floating_point()
-        ):  # images stored in parquet decode to float [0, 1] even with return_uint8
+        if image.is_floating_point():  # parquet-stored images decode to float [0, 1], even with return_uint8
             image = (image * 255).round().clamp(0, 255).to(torch.uint8)
         return image.permute(1, 2, 0).contiguous().numpy()
 

@@ -218,9 +218,8 @@ class ActionHead(nn.Module):
                 f"action head sequence of {n} tokens (chunk {self.chunk_size} + {tokens.shape[1]} VLM "
                 f"tokens) exceeds max_len {self.max_len}: use fewer/smaller views or raise head_max_len"
             )
-        tokens = (
-            tokens + self.pos_emb[:, self.chunk_size : n]
-        )  # context positions follow the H action positions
+        # context positions follow the H action positions
+        tokens = tokens + self.pos_emb[:, self.chunk_size : n]
         key_mask = (
             None if z_mask is None else torch.cat([z_mask.new_ones(z.shape[0], self.chunk_size), z_mask], 1)
         )

@@ -44,9 +44,7 @@ class SimVLAConfig(PreTrainedConfig):
     action_layout: list[tuple[str, int]] | None = None
     # Galaxea-style "中文@English" tasks: keep segment [task_segment] of task.split("@"); None = whole text.
     task_segment: int | None = None
-    default_task: str | None = (
-        None  # instruction for envs that give none (e.g. PushT); None = empty is an error
-    )
+    default_task: str | None = None  # instruction for envs that give none (e.g. PushT); None: an error
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
             "VISUAL": NormalizationMode.IDENTITY,  # images use image_mean/std inside the policy

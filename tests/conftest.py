@@ -75,6 +75,17 @@ def tiny_dataset(tmp_path_factory) -> Path:
     return write_dataset(tmp_path_factory.mktemp("datasets") / "tiny")
 
 
+def tiny_head(conditioning="concat", **overrides):
+    """A seeded tiny action head (context width 24) in eval mode, for head-level tests."""
+    from lerobot_policy_simvla.action_head import ActionHead
+
+    torch.manual_seed(0)
+    kwargs = dict(
+        action_dim=7, state_dim=8, context_dim=24, chunk_size=10, hidden_size=32, depth=2, num_heads=4
+    )
+    return ActionHead(**(kwargs | overrides), conditioning=conditioning).eval()
+
+
 def tiny_policy_flags(vlm_dir: Path) -> list[str]:
     """A SimVLA small enough to train in seconds on CPU, same code paths as the paper model."""
     return [

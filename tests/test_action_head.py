@@ -1,5 +1,6 @@
 import pytest
 import torch
+from conftest import tiny_head
 
 from lerobot_policy_simvla.action_head import ActionHead
 
@@ -11,21 +12,6 @@ def test_concat_head_parameter_counts_match_the_paper_heads(size, expected):
     with torch.device("meta"):
         head = ActionHead(**DIMS, hidden_size=size[0], depth=size[1], num_heads=size[2])
     assert sum(p.numel() for p in head.parameters()) == expected
-
-
-def tiny_head(conditioning="concat", **kw):
-    torch.manual_seed(0)
-    return ActionHead(
-        action_dim=7,
-        state_dim=8,
-        context_dim=24,
-        chunk_size=10,
-        hidden_size=32,
-        depth=2,
-        num_heads=4,
-        conditioning=conditioning,
-        **kw,
-    ).eval()
 
 
 def inputs(b=2, length=12):

@@ -4,7 +4,7 @@ import math
 
 import pytest
 import torch
-from conftest import make_batch, make_config
+from conftest import make_batch, make_config, tiny_head
 
 from lerobot_policy_simvla import SimVLAPolicy
 from lerobot_policy_simvla.action_head import ActionHead
@@ -66,17 +66,7 @@ def masked_reference(head: ActionHead, z, z_mask, state, x_t, t):
 
 
 def test_prefix_cache_variant_equals_its_masked_full_sequence():
-    torch.manual_seed(0)
-    head = ActionHead(
-        action_dim=7,
-        state_dim=8,
-        context_dim=24,
-        chunk_size=10,
-        hidden_size=32,
-        depth=3,
-        num_heads=4,
-        context_attends_actions=False,
-    ).eval()
+    head = tiny_head(depth=3, context_attends_actions=False)
     z, state, x_t, t = torch.randn(2, 12, 24), torch.randn(2, 8), torch.randn(2, 10, 7), torch.rand(2)
     mask = torch.ones(2, 12, dtype=torch.bool)
     mask[1, 9:] = False

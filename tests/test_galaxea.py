@@ -5,7 +5,7 @@ import json
 
 import pytest
 import torch
-from conftest import make_batch, make_config, run_cli
+from conftest import make_batch, make_config, run_cli, tiny_policy_flags
 from galaxea import GALAXEA_ACTION_KEYS, GALAXEA_STATE_KEYS, write_synthetic_galaxea
 
 from lerobot_policy_simvla import SimVLAPolicy
@@ -31,14 +31,7 @@ def test_train_with_the_galaxea_preset_and_replay_eval(merged, tiny_florence2, t
         "--dataset.repo_id=local/galaxea",
         f"--dataset.root={merged}",
         "--dataset.video_backend=pyav",
-        f"--policy.vlm_model_name={tiny_florence2}",
-        "--policy.load_vlm_weights=false",
-        "--policy.image_size=64",
-        "--policy.head_hidden_size=32",
-        "--policy.head_depth=2",
-        "--policy.head_num_heads=4",
-        "--policy.device=cpu",
-        "--policy.dtype=float32",
+        *tiny_policy_flags(tiny_florence2),
         "--steps=2",
         "--batch_size=2",
         "--num_workers=0",

@@ -1,6 +1,6 @@
 """SimVLA as a LeRobot policy plugin. Importing registers the `simvla` policy type and the env types."""
 
-from . import envs  # noqa: F401  registers the env types dataset_replay and libero_pro
+from . import envs  # noqa: F401  registers the env types dataset_replay, libero_pro and simpler_widowx
 from .configuration_simvla import SimVLAConfig
 from .modeling_simvla import SimVLAPolicy
 from .processor_simvla import make_simvla_pre_post_processors

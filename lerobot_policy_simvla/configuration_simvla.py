@@ -10,13 +10,15 @@ import logging
 import math
 from dataclasses import dataclass, field
 
-from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
+from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTrainedConfig
 from lerobot.optim import AdamWConfig, OptimizerConfig
 from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig, CosineDecayWithWarmupSchedulerConfig
+from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
 CONDITIONING_MODES = ("concat", "cross_attention", "adaln")  # T6 "Condition injection"
 HEAD_PRESETS = {"small": (768, 12, 12), "large": (1024, 24, 16)}  # (hidden, depth, heads), T6
 HEAD_FIELDS = ("head_hidden_size", "head_depth", "head_num_heads")  # what a preset fills in
+EMPTY_CAMERA_PREFIX = "observation.images.empty_camera_"  # SmolVLA's and pi0's placeholder names
 logger = logging.getLogger(__name__)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -39,6 +41,10 @@ class SimVLAConfig(PreTrainedConfig):
     n_action_steps: int = 5  # executed before re-planning (authors: LIBERO receding horizon, §3.3)
     # Cameras in the order the VLM sees them; None = every VISUAL input feature in input order.
     camera_keys: list[str] | None = None
+    # Views that may be absent (SmolVLA/pi0/X-VLA's field): adds N always-blank placeholder cameras
+    # observation.images.empty_camera_{i}, and lets up to N cameras be missing from an observation. A
+    # blank view keeps its slot and is masked out of the VLM and the head: it never changes the actions.
+    empty_cameras: int = 0
     state_key: str = "observation.state"  # proprio s_t; multi-key robots: merge with simvla-merge-keys
     # [[key, dim], ...] of a merged action (simvla-merge-keys); read from the dataset when training on one.
     action_layout: list[tuple[str, int]] | None = None
@@ -111,13 +117,19 @@ class SimVLAConfig(PreTrainedConfig):
 
     # --- speed / memory (same math) ------------------------------------------------------------------
     inference_autocast_bf16: bool = False  # bf16 autocast in predict_action_chunk (within bf16 tolerance)
-    compile_head: bool = False  # torch.compile the head's velocity function
+    compile_model: bool = False  # torch.compile the head's velocity (lerobot-rollout --use_torch_compile)
+    compile_head: bool | None = None  # the old name of compile_model: configs saved with it still load
     cuda_graph: bool = False  # CUDA only: each Euler step replays the head's velocity from a CUDA graph
     gradient_checkpointing: bool = False  # recompute VLM and head activations in backward: less memory
     optimizer_fused: bool = False  # torch's fused AdamW kernel: same update, ~3x faster optimizer step
 
+    # --- deployment ----------------------------------------------------------------------------------
+    rtc_config: RTCConfig | None = None  # Real-Time Chunking; set by lerobot-rollout --inference.type=rtc
+
     def __post_init__(self):
         super().__post_init__()
+        if self.compile_head is not None:  # a config saved before the rename
+            self.compile_model, self.compile_head = self.compile_model or self.compile_head, None
         try:
             self._fill_head_from_preset()
             self._validate()
@@ -172,27 +184,63 @@ class SimVLAConfig(PreTrainedConfig):
                 f"normalization_mapping={self.normalization_mapping} is invalid: it lacks {missing} "
                 "(give every feature type a mode; IDENTITY turns normalization off on purpose)"
             )
-        if self.cuda_graph and self.compile_head:
+        if self.cuda_graph and self.compile_model:
             raise ValueError(
-                "cuda_graph and compile_head are alternatives: pick one (torch.compile with "
+                "cuda_graph and compile_model are alternatives: pick one (torch.compile with "
                 "mode='reduce-overhead' would capture CUDA graphs itself)"
+            )
+        self.check_rtc()
+
+    def check_rtc(self) -> None:
+        """Also called when lerobot-rollout sets rtc_config on a loaded policy."""
+        rtc = self.rtc_config
+        if rtc is not None and rtc.enabled and rtc.execution_horizon > self.chunk_size:
+            raise ValueError(
+                f"RTC execution_horizon={rtc.execution_horizon} exceeds chunk_size={self.chunk_size}: the "
+                "previous chunk's leftover is cut to the horizon and must fit in one chunk; set "
+                f"--inference.rtc.execution_horizon={self.chunk_size} or less"
+            )
+        if self.cuda_graph and rtc is not None and rtc.enabled:
+            raise ValueError(
+                "cuda_graph=True cannot run with Real-Time Chunking (the graphed Euler step has no RTC "
+                "guidance, and it is unverified without a GPU): leave --policy.cuda_graph off, or use "
+                "--inference.type=sync"
             )
 
     # --- features ------------------------------------------------------------------------------------
     @property
+    def empty_camera_keys(self) -> list[str]:
+        return [f"{EMPTY_CAMERA_PREFIX}{i}" for i in range(self.empty_cameras)]
+
+    @property
     def cameras(self) -> list[str]:
+        """The views in the order the VLM sees them; the empty-camera placeholders come last."""
         if self.camera_keys is not None:
-            return list(self.camera_keys)
-        return [k for k, ft in self.input_features.items() if ft.type is FeatureType.VISUAL]
+            real = list(self.camera_keys)
+        else:
+            real = [
+                k
+                for k, ft in self.input_features.items()
+                if ft.type is FeatureType.VISUAL and k not in self.empty_camera_keys
+            ]
+        return real + self.empty_camera_keys
 
     def validate_features(self) -> None:
         """Called by the policy: fail early, naming what is missing and how to fix it."""
-        visual = [k for k, ft in self.input_features.items() if ft.type is FeatureType.VISUAL]
+        visual = [
+            k
+            for k, ft in self.input_features.items()
+            if ft.type is FeatureType.VISUAL and k not in self.empty_camera_keys
+        ]
         if not visual:
             raise ValueError(
                 "SimVLA needs at least one camera (a VISUAL input feature); the dataset/env has none"
             )
-        for cam in self.cameras:
+        for key in self.empty_camera_keys:  # as SmolVLA: placeholders are input features, never in a batch
+            self.input_features[key] = PolicyFeature(
+                type=FeatureType.VISUAL, shape=self.input_features[visual[0]].shape
+            )
+        for cam in self.cameras[: len(self.cameras) - self.empty_cameras]:
             if cam not in visual:
                 raise ValueError(
                     f"camera_keys lists {cam!r}, which is not a camera input feature; available: "
@@ -304,6 +352,7 @@ FIELD_RULES = {
         ),
         "None or a non-empty list of distinct camera keys",
     ),
+    "empty_cameras": (_int(0), "an int ≥ 0"),
     "state_key": (lambda v: isinstance(v, str) and v, "a feature key, e.g. 'observation.state'"),
     "action_layout": (
         _optional(lambda v: all(isinstance(k, str) and _int(1)(d) for k, d in v)),
@@ -351,4 +400,5 @@ FIELD_RULES = {
     "vlm_freeze_steps": (_int(0), "an int ≥ 0"),
     "train_seed": (_optional(_int(0)), "None or an int ≥ 0"),
     "dtype": (_one_of("bfloat16", "float16", "float32"), "'bfloat16', 'float16' or 'float32'"),
+    "rtc_config": (lambda v: v is None or isinstance(v, RTCConfig), "None or an RTCConfig"),
 }

@@ -38,9 +38,8 @@ class InputPreparer:
 
     def __call__(self, batch: dict) -> ModelInputs:
         state = self._state(batch)
-        images = self._images(batch, state.shape[0])
+        images, image_mask = self._images(batch, state.shape[0])
         input_ids, text_mask = self._tokenize(batch.get("task"), state.shape[0], state.device)
-        image_mask = torch.ones(images.shape[:2], dtype=torch.bool, device=images.device)
         return ModelInputs(
             images, image_mask, input_ids, text_mask if self.config.mask_padding else None, state
         )
@@ -77,7 +76,8 @@ class InputPreparer:
             )
         return state
 
-    def _images(self, batch: dict, batch_size: int) -> Tensor:
+    def _images(self, batch: dict, batch_size: int) -> tuple[Tensor, Tensor]:
+        """(B, V, 3, S, S) normalised views and their mask (B, V): False for a blank (absent) view."""
         known = {k for k, ft in self.config.input_features.items() if ft.type is FeatureType.VISUAL}
         unknown = sorted(
             k
@@ -89,14 +89,25 @@ class InputPreparer:
                 f"unknown camera(s) {unknown}: this policy was trained with {sorted(known)}. Map names "
                 'with --rename_map=\'{"<env key>": "<policy key>"}\' or drop the extra camera'
             )
-        size, views = self.config.image_size, []
+        size, views, present = self.config.image_size, [], []
+        real = [c for c in self.config.cameras if c not in self.config.empty_camera_keys]
+        absent = [c for c in real if c not in batch]
+        if len(absent) > self.config.empty_cameras or len(absent) == len(real):
+            given = sorted(k for k in batch if k.startswith("observation.image"))
+            allow = (
+                "at least one camera must be present"
+                if len(absent) == len(real)
+                else f"or train with --policy.empty_cameras={len(absent)} to let that many views be absent"
+            )
+            raise KeyError(
+                f"camera(s) {absent} expected by the policy are missing from the observation (cameras "
+                f'present: {given}). Map names with --rename_map=\'{{"<env key>": "{absent[0]}"}}\', {allow}'
+            )
         for cam in self.config.cameras:
-            if cam not in batch:
-                present = sorted(k for k in batch if k.startswith("observation.image"))
-                raise KeyError(
-                    f"camera {cam!r} expected by the policy is missing from the observation (cameras "
-                    f'present: {present}). Map names with --rename_map=\'{{"<env key>": "{cam}"}}\''
-                )
+            if cam not in batch:  # a placeholder or an allowed absent view: blank, masked out below
+                views.append(None)
+                present.append(False)
+                continue
             img = float_tensor(cam, batch[cam])
             if img.dim() != 4 or img.shape[1] != 3:
                 raise ValueError(
@@ -121,10 +132,13 @@ class InputPreparer:
                     align_corners=False,
                 )
             views.append(img)
-        images = torch.stack(views, dim=1)  # (B, V, 3, S, S)
+            present.append(True)
+        shown = next(v for v in views if v is not None)
+        images = torch.stack([shown.new_zeros(shown.shape) if v is None else v for v in views], dim=1)
         mean = torch.tensor(self.config.image_mean, device=images.device).view(1, 1, 3, 1, 1)
         std = torch.tensor(self.config.image_std, device=images.device).view(1, 1, 3, 1, 1)
-        return (images - mean) / std
+        image_mask = torch.tensor(present, device=images.device).expand(batch_size, -1)  # (B, V)
+        return (images - mean) / std, image_mask
 
     def _tokenize(self, tasks, batch_size: int, device) -> tuple[Tensor, Tensor]:
         if tasks is None and self.config.default_task:

@@ -16,6 +16,7 @@ from pathlib import Path
 import torch
 from lerobot.policies.common.flow_matching import euler_integrate
 from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.policies.rtc.modeling_rtc import RTCProcessor
 from torch import Tensor, nn
 
 from . import flow_matching as fm
@@ -36,6 +37,14 @@ from .processor_simvla import check_saved_processors
 from .vlm import VLMBackbone, load_backbone, load_tokenizer
 
 logger = logging.getLogger(__name__)
+# LoRA defaults (lerobot-train --peft.method_type=LORA): adapters on every attention projection of the VLM's
+# language/fusion model (its vision tower stays frozen) and of the action head; the modules that map to and
+# from a robot's action/state space and the VLM→head projection train fully, as a new embodiment needs.
+PEFT_TARGET_MODULES = (
+    r"model\.vlm\.(?!.*vision).*\.self_attn\.(q|k|v|o|out)_proj"
+    r"|model\.head\.blocks\.\d+\.(attn|cross_attn)\.(qkv|q|kv|proj)"
+)
+PEFT_FULLY_TRAINED = ["action_encoder", "action_decoder", "context_proj"]
 
 
 def head_from_config(config: SimVLAConfig, context_dim: int) -> ActionHead:
@@ -72,7 +81,7 @@ class SimVLA(nn.Module):
             self.head.gradient_checkpointing = True
         # What each Euler step calls: the head's velocity, optionally compiled or replayed from a CUDA graph.
         self.inference_velocity = self.head.velocity
-        if config.compile_head:
+        if config.compile_model:
             self.inference_velocity = torch.compile(self.head.velocity)
         if config.cuda_graph:
             self.inference_velocity = CUDAGraphed(self.head.velocity, self.head)
@@ -99,11 +108,13 @@ class SimVLA(nn.Module):
         v = self.head.velocity(ctx, fm.interpolate(actions, noise, t), t)
         return fm.masked_mse(v, fm.target_velocity(actions, noise), is_pad, reduction)
 
-    def sample_actions(self, inputs: ModelInputs, noise: Tensor) -> Tensor:
-        """Encode once, then integrate from noise (B, H, d_a) at t = 1 to normalised actions at t = 0."""
+    def sample_actions(self, inputs: ModelInputs, noise: Tensor, **rtc) -> Tensor:
+        """Encode once, then integrate from noise (B, H, d_a) at t = 1 to normalised actions at t = 0.
+        `rtc`: LeRobot's Real-Time Chunking arguments of euler_integrate (guidance toward the previous
+        chunk's leftover); the flow convention (x_t = t·ε + (1 − t)·x, v = ε − x) is the one it assumes."""
         ctx = self.encode(inputs)
         return euler_integrate(
-            lambda x, t: self.inference_velocity(ctx, x, t), noise, self.config.num_inference_steps
+            lambda x, t: self.inference_velocity(ctx, x, t), noise, self.config.num_inference_steps, **rtc
         )
 
 
@@ -118,8 +129,8 @@ class SimVLAPolicy(PreTrainedPolicy):
         super().__init__(config)
         if dataset_meta is not None and config.action_layout is None:
             # None unless the dataset was merged by simvla-merge-keys
-            layouts = read_layouts(dataset_meta.root)
-            config.action_layout = [list(kd) for kd in layouts["action"]] if layouts else None
+            layouts = read_layouts(dataset_meta.features, dataset_meta.root) or {}
+            config.action_layout = [list(kd) for kd in layouts["action"]] if "action" in layouts else None
         config.validate_features()
         source = vlm_dir or config.vlm_model_name
         vlm, self.vlm_config = load_backbone(source, load_weights=config.load_vlm_weights and vlm_dir is None)
@@ -131,6 +142,7 @@ class SimVLAPolicy(PreTrainedPolicy):
         self.register_buffer("training_forward_passes", torch.zeros((), dtype=torch.long))
         self._trains_outside_freeze: set[str] | None = None  # recorded at the first training forward
         self._vlm_lr_applied = False  # get_optim_params was called: the optimizer has the VLM group
+        self.init_rtc_processor()
         self.reset()
 
     # --- LeRobot API ---------------------------------------------------------------------------------
@@ -138,6 +150,17 @@ class SimVLAPolicy(PreTrainedPolicy):
         """Called at every episode start: drop queued actions, re-seed the inference noise if seeded."""
         self._action_queue = deque(maxlen=self.config.n_action_steps)
         self._noise_generator = None  # created on first use, on the input's device
+
+    def supports_rtc(self) -> bool:
+        return True
+
+    def init_rtc_processor(self):
+        """lerobot-rollout --inference.type=rtc sets config.rtc_config on a loaded policy, then calls this."""
+        self.config.check_rtc()
+        self.rtc_processor = RTCProcessor(self.config.rtc_config) if self.config.rtc_config else None
+
+    def _rtc_enabled(self) -> bool:
+        return self.config.rtc_config is not None and self.config.rtc_config.enabled
 
     def get_optim_params(self) -> list[dict]:
         """Two groups: the VLM at lr × vlm_lr_multiplier (T6), everything else at lr."""
@@ -164,8 +187,18 @@ class SimVLAPolicy(PreTrainedPolicy):
         return loss, ({"loss": loss.item()} if reduction == "mean" else {})
 
     @torch.no_grad()
-    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
-        """(B, chunk_size, action_dim) normalised actions: the VLM runs once, then Euler steps in the head."""
+    def predict_action_chunk(
+        self,
+        batch: dict[str, Tensor],
+        noise: Tensor | None = None,
+        inference_delay: int | None = None,
+        prev_chunk_left_over: Tensor | None = None,
+        execution_horizon: int | None = None,
+        **kwargs,
+    ) -> Tensor:
+        """(B, chunk_size, action_dim) normalised actions: the VLM runs once, then Euler steps in the head.
+        With RTC enabled, the first `inference_delay` actions are guided onto `prev_chunk_left_over`
+        (the previous chunk's unexecuted, normalised actions)."""
         inputs = self.prepare_inputs(batch)
         device = inputs.state.device
         if self.config.cuda_graph and device.type != "cuda":
@@ -183,12 +216,26 @@ class SimVLAPolicy(PreTrainedPolicy):
                 "action_dim): one standard-normal sample per action of the chunk"
             )
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.config.inference_autocast_bf16):
-            actions = self.model.sample_actions(inputs, noise.float().to(device))
+            actions = self.model.sample_actions(
+                inputs,
+                noise.float().to(device),
+                rtc_processor=self.rtc_processor,
+                rtc_enabled=self._rtc_enabled(),
+                inference_delay=inference_delay,
+                prev_chunk_left_over=prev_chunk_left_over,
+                execution_horizon=execution_horizon,
+            )
         return actions.float()
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
         """Receding horizon: predict a chunk, execute its first n_action_steps, then re-plan."""
+        if self._rtc_enabled():
+            raise ValueError(
+                "select_action does not run Real-Time Chunking: RTC needs the previous chunk's leftover, "
+                "which lerobot-rollout --inference.type=rtc passes to predict_action_chunk; disable "
+                "rtc_config to use select_action"
+            )
         if not self._action_queue:
             chunk = self.predict_action_chunk(batch, noise=noise)[:, : self.config.n_action_steps]
             self._action_queue.extend(chunk.transpose(0, 1))  # n_action_steps × (B, d_a)
@@ -245,10 +292,24 @@ class SimVLAPolicy(PreTrainedPolicy):
             return
         if self._trains_outside_freeze is None:
             self._trains_outside_freeze = {n for n, p in self.model.named_parameters() if p.requires_grad}
+            if self.training_forward_passes >= self.config.vlm_freeze_steps:
+                # LeRobot loads a resumed run and a fine-tune's --policy.path the same way: the count
+                # must continue for --resume to be exact, so a fine-tune starts past its window.
+                logger.warning(
+                    "the vlm_freeze_steps=%d window is already over: this checkpoint has trained %d forward "
+                    "passes, and the count continues over the checkpoint's life (so --resume is exact). To "
+                    "freeze again when fine-tuning from it, set --policy.vlm_freeze_steps=%d",
+                    self.config.vlm_freeze_steps,
+                    int(self.training_forward_passes),
+                    int(self.training_forward_passes) + self.config.vlm_freeze_steps,
+                )
         in_window = bool(self.training_forward_passes < self.config.vlm_freeze_steps)
         for name, p in self.model.named_parameters():
             encoder_decoder = name.startswith(("head.action_encoder.", "head.action_decoder."))
             p.requires_grad_(name in self._trains_outside_freeze and (encoder_decoder or not in_window))
+
+    def _get_default_peft_targets(self) -> dict:
+        return {"target_modules": PEFT_TARGET_MODULES, "modules_to_save": list(PEFT_FULLY_TRAINED)}
 
     # --- save / load -----------------------------------------------------------------------------------
     def _save_pretrained(self, save_directory: Path, state_dict=None) -> None:
@@ -259,6 +320,8 @@ class SimVLAPolicy(PreTrainedPolicy):
         card = super().generate_model_card(
             dataset_repo_id, model_type, license, tags, cfg=cfg, dataset_meta=dataset_meta
         )
+        if not Path(self.config.vlm_model_name).exists():  # a hub id (a local VLM dir is no base model)
+            card.data.base_model = self.config.vlm_model_name
         head_params = sum(p.numel() for p in self.model.head.parameters())
         card.text += model_card_text(self.config, self.vlm_config.model_type, head_params, dataset_repo_id)
         return card

@@ -26,6 +26,8 @@ from safetensors.torch import load_file
 from .configuration_simvla import SimVLAConfig
 
 logger = logging.getLogger(__name__)
+FIX_SAVED_STATS = "re-save the processors from the dataset's stats"
+FIX_DATASET_STATS = "recompute the dataset stats"
 REQUIRED_STATS = {
     NormalizationMode.MEAN_STD: ("mean", "std"),
     NormalizationMode.MIN_MAX: ("min", "max"),
@@ -40,8 +42,8 @@ def check_stats(
     """Every feature with a non-identity normalization needs finite stats of the feature's shape; a negative
     spread is corrupt, and a constant state dimension would blow up at eval (a constant action is fine).
     `source` names where the stats came from (a saved processor file) in the messages."""
-    where = f"{source}: " if source else ""
-    fix = "re-save the processors from the dataset's stats" if source else "recompute the dataset stats"
+    where = f"{source}: " if source else ""  # pragma: no mutate (message text)
+    fix = FIX_SAVED_STATS if source else FIX_DATASET_STATS  # pragma: no mutate (message text)
     for key, ft in features.items():
         mode = NormalizationMode(norm_map.get(ft.type.value, NormalizationMode.IDENTITY))
         if mode is NormalizationMode.IDENTITY:
@@ -54,7 +56,8 @@ def check_stats(
                 "LeRobot dataset (its meta/stats.json), load a checkpoint whose processors hold them, or set "
                 f"--policy.normalization_mapping to IDENTITY for {ft.type.value} on purpose"
             )
-        lo, hi = (torch.as_tensor(entry[n], dtype=torch.float64) for n in names)
+        # in float32, as LeRobot's (un)normalizer holds them: a std of 1e39 is finite in float64 only
+        lo, hi = (torch.as_tensor(entry[n], dtype=torch.float32) for n in names)
         if lo.shape != ft.shape or hi.shape != ft.shape:
             raise ValueError(
                 f"{where}stats for {key!r} have shape {tuple(lo.shape)}, the feature has {ft.shape}: {fix}"

@@ -12,8 +12,9 @@ from transformers import AutoConfig, AutoModel, AutoTokenizer, PretrainedConfig,
 
 
 class VLMBackbone(nn.Module):
-    """Interface. `encode` takes normalised views (B, V, 3, S, S), a view mask (B, V) of valid views
-    (a prefix), text ids (B, L) and a text mask (B, L) or None; returns tokens (B, N, D) and their mask."""
+    """Interface. `encode` takes normalised views (B, V, 3, S, S), a view mask (B, V) (False = a blank
+    view, masked out), text ids (B, L) and a text mask (B, L) or None; returns tokens (B, N, D) and their
+    mask."""
 
     hidden_size: int
     patch_multiple: int  # image side must be a multiple of this
@@ -33,9 +34,12 @@ class VLMBackbone(nn.Module):
         views = self.encode_views(images.flatten(0, 1))  # (B·V, T, D): T tokens per view
         views = views.reshape(b, v * views.shape[1], views.shape[2])  # (B, V·T, D)
         tokens_per_view = views.shape[1] // v
-        mask = None
-        if text_mask is not None:
-            mask = torch.cat([image_mask.repeat_interleave(tokens_per_view, dim=1), text_mask.bool()], dim=1)
+        mask = None  # None = attend to every token
+        if text_mask is not None or not image_mask.all():  # padded text, or blank (absent) views
+            text_mask = (
+                torch.ones_like(input_ids, dtype=torch.bool) if text_mask is None else text_mask.bool()
+            )
+            mask = torch.cat([image_mask.repeat_interleave(tokens_per_view, dim=1), text_mask], dim=1)
         embeds = torch.cat([views, self.embed_text(input_ids).to(views.dtype)], dim=1)  # (B, V·T + L, D)
         return self.fuse(embeds, mask), mask
 

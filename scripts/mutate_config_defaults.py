@@ -3,6 +3,7 @@ inside functions). Each default is changed in the source, one at a time, and the
 it; a default whose change no test notices is a survivor.
 
     .venv/bin/python scripts/mutate_config_defaults.py            # ≈ 15 s per field on a 2-core CPU
+    .venv/bin/python scripts/mutate_config_defaults.py FIELD ...  # only these fields
 
 Prints one line per field and the score; exits 1 if any mutant survives. The source file is restored after
 each run (and on Ctrl-C).
@@ -57,7 +58,10 @@ def main() -> int:
     lines = original.splitlines(keepends=True)
     results, not_literal = {}, []
     try:
+        only = set(sys.argv[1:])
         for name, value in fields(original):
+            if only and name not in only:
+                continue
             new = mutated(value)
             if new is None:
                 not_literal.append(name)  # a module constant or a default_factory: see the contract test

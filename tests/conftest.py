@@ -155,16 +155,11 @@ def make_batch(batch_size: int = 2, chunk: int = 10, seed: int = 0, size: int = 
     }
 
 
-@pytest.fixture(scope="session")
-def trained_checkpoint(tiny_dataset, tiny_smolvlm, tmp_path_factory) -> Path:
-    """A `pretrained_model/` written by the real lerobot-train (2 steps)."""
-    out = tmp_path_factory.mktemp("trained") / "run"
+def train_two_steps(out: Path, *flags: str) -> Path:
+    """The real lerobot-train, 2 steps at batch 2 into `out`; returns the checkpoint's pretrained_model/."""
     run_cli(
         "lerobot-train",
-        "--policy.type=simvla",
-        "--dataset.repo_id=local/tiny",
-        f"--dataset.root={tiny_dataset}",
-        *tiny_policy_flags(tiny_smolvlm),
+        *flags,
         "--steps=2",
         "--batch_size=2",
         "--num_workers=0",
@@ -172,3 +167,15 @@ def trained_checkpoint(tiny_dataset, tiny_smolvlm, tmp_path_factory) -> Path:
         f"--output_dir={out}",
     )
     return out / "checkpoints" / "last" / "pretrained_model"
+
+
+@pytest.fixture(scope="session")
+def trained_checkpoint(tiny_dataset, tiny_smolvlm, tmp_path_factory) -> Path:
+    """A `pretrained_model/` written by the real lerobot-train (2 steps)."""
+    return train_two_steps(
+        tmp_path_factory.mktemp("trained") / "run",
+        "--policy.type=simvla",
+        "--dataset.repo_id=local/tiny",
+        f"--dataset.root={tiny_dataset}",
+        *tiny_policy_flags(tiny_smolvlm),
+    )

@@ -85,3 +85,39 @@ def test_invalid_head_shapes_are_refused_by_the_config():
         SimVLAConfig(head_hidden_size=30, head_num_heads=4)
     with pytest.raises(ValueError, match="conditioning"):
         SimVLAConfig(conditioning="film")
+
+
+def test_adaln_condition_pools_the_valid_context_tokens():
+    """AdaLN's condition: the mean of the projected context over valid tokens (all of them without a mask),
+    plus the projected proprio."""
+    head = tiny_head("adaln")
+    z, state = torch.randn(2, 6, 24), torch.randn(2, 8)
+    one_valid = torch.zeros(2, 6, dtype=torch.bool)
+    one_valid[:, 2] = True
+    with torch.no_grad():
+        tokens, proprio = head.context_proj(z), head.state_proj(state)
+        unmasked = head.encode_context(z, None, state).cond
+        assert torch.allclose(unmasked, tokens.mean(1) + proprio, atol=1e-6)
+        assert torch.equal(head.encode_context(z, torch.ones(2, 6, dtype=torch.bool), state).cond, unmasked)
+        assert torch.allclose(
+            head.encode_context(z, one_valid, state).cond, tokens[:, 2] + proprio, atol=1e-6
+        )
+
+
+def test_attention_dropout_applies_in_training_only():
+    from lerobot_policy_simvla.action_head import Attention
+
+    torch.manual_seed(0)
+    attn, x = Attention(32, 4, dropout=0.5), torch.randn(2, 6, 32)
+    with torch.no_grad():
+        assert not torch.equal(attn.train()(x), attn(x))  # a fresh dropout mask per call
+        assert torch.equal(attn.eval()(x), attn(x))
+
+
+def test_the_sequence_may_fill_max_len_exactly():
+    """chunk_size + VLM tokens = max_len fits the position embedding; one token more is an error."""
+    head = tiny_head(max_len=16)  # chunk 10 + 6 context tokens
+    with torch.no_grad():
+        head.encode_context(torch.randn(1, 6, 24), None, torch.randn(1, 8))
+        with pytest.raises(ValueError, match="exceeds max_len 16"):
+            head.encode_context(torch.randn(1, 7, 24), None, torch.randn(1, 8))

@@ -4,6 +4,7 @@ import json
 import logging
 import shutil
 
+import numpy as np
 import pytest
 import torch
 from conftest import make_batch, make_config, run_cli
@@ -115,6 +116,12 @@ def test_action_dimension_mismatch_in_training(policy):
         policy.forward(_drop(batch, "action"))
 
 
+def test_a_padding_mask_that_is_not_a_tensor(policy):
+    batch = make_batch() | {"action_is_pad": [[False] * 10] * 2}
+    with pytest.raises(ValueError, match=r"batch\['action_is_pad'\] has shape list"):
+        policy.forward(batch)
+
+
 def test_float64_actions_train_as_float32(policy):
     """A float64 chunk (e.g. from numpy) is cast, not refused: the loss is the float32 chunk's."""
     batch = make_batch()
@@ -196,6 +203,41 @@ def test_truncation_is_logged_once(policy, caplog):
     assert sum("truncated" in r.message for r in caplog.records) == 1
 
 
+def test_truncation_is_logged_from_the_first_token_cut_and_not_before(policy, caplog):
+    limit, count = policy.config.tokenizer_max_length, policy.prepare_inputs.tokenizer
+    words = next(n for n in range(1, 200) if len(count(" ".join(["pick"] * n))["input_ids"]) > limit)
+    for n, cut in [(words - 1, False), (words, True)]:  # fits exactly / one token too many
+        caplog.clear()
+        with caplog.at_level(logging.WARNING):
+            policy.prepare_inputs._tokenize_one(" ".join(["pick"] * n))
+        assert any("truncated" in r.message for r in caplog.records) == cut, n
+
+
+def test_the_batchs_own_task_wins_over_default_task_and_pad_flags_are_no_cameras(tiny_smolvlm):
+    """A dataset batch carries `<camera>_is_pad` flags (delta timestamps); they are not unknown cameras."""
+    policy = SimVLAPolicy(make_config(tiny_smolvlm, default_task="stack the blocks"))
+    batch = make_batch() | {"observation.images.image_is_pad": torch.zeros(2, dtype=torch.bool)}
+    ids = policy.prepare_inputs(batch).input_ids
+    assert ids[0].tolist() == policy.prepare_inputs._tokenize_one(batch["task"][0])[0]
+
+
+def test_task_segments_and_the_default_task(tiny_smolvlm):
+    """task_segment picks one "@"-separated part (negative indices count from the end); an empty part
+    falls back to default_task, a non-empty one never does."""
+
+    def tokens(config_overrides, task):
+        policy = SimVLAPolicy(make_config(tiny_smolvlm, **config_overrides))
+        return policy.prepare_inputs._tokenize_one(task)
+
+    english = tokens({}, "put it on the plate")
+    for segment in (-1, 1):
+        assert tokens({"task_segment": segment}, "中文@put it on the plate") == english
+    assert tokens({"task_segment": -2}, "put it on the plate@中文") == english
+    with_default = {"task_segment": -1, "default_task": "put it on the plate"}
+    assert tokens(with_default, "中文@") == english  # the English part is empty
+    assert tokens(with_default, "中文@stack the blocks") == tokens({}, "stack the blocks")
+
+
 STATS = {
     "observation.state": {"mean": torch.zeros(8), "std": torch.ones(8)},
     "action": {"mean": torch.zeros(7), "std": torch.ones(7)},
@@ -215,11 +257,15 @@ STATS = {
         ({**STATS, "action": {"mean": torch.zeros(7), "std": -torch.ones(7)}}, "negative std"),
         ({**STATS, "action": {"mean": torch.full((7,), float("nan")), "std": torch.ones(7)}}, "NaN or inf"),
         ({**STATS, "action": {"mean": torch.zeros(6), "std": torch.ones(6)}}, "shape"),
+        ({**STATS, "action": {"mean": torch.zeros(7), "std": torch.ones(6)}}, "shape"),  # std alone
+        # finite in float64, inf in the float32 the normalizer divides by: every action would be 0
+        ({**STATS, "action": {"mean": np.zeros(7), "std": np.full(7, 1e39)}}, "NaN or inf"),
     ],
 )
 def test_bad_normalization_stats(tiny_smolvlm, stats, message):
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(ValueError, match=message) as err:
         make_simvla_pre_post_processors(make_config(tiny_smolvlm), stats)
+    assert str(err.value).startswith(("stats for", "normalization stats"))  # no file to name: the dataset's
 
 
 def test_constant_action_dims_are_allowed_with_a_warning(tiny_smolvlm, caplog):
@@ -247,6 +293,24 @@ def test_quantile_normalization_needs_quantiles(tiny_smolvlm):
         k: {"q01": -torch.ones(v["mean"].shape), "q99": torch.ones(v["mean"].shape)} for k, v in STATS.items()
     }
     make_simvla_pre_post_processors(config, quantiles)
+
+
+def test_min_max_stats_are_checked_by_their_range(tiny_smolvlm):
+    from lerobot.configs import NormalizationMode
+
+    from lerobot_policy_simvla.processor_simvla import check_stats
+
+    features = make_config(tiny_smolvlm).input_features
+    state = {"observation.state": features["observation.state"]}
+    min_max = {"STATE": NormalizationMode.MIN_MAX}
+    with pytest.raises(ValueError, match="negative range"):  # max below min, though max > 0
+        check_stats(
+            state, min_max, {"observation.state": {"min": torch.full((8,), 2.0), "max": torch.ones(8)}}
+        )
+    with pytest.raises(ValueError, match="zero spread"):  # min == max ≠ 0
+        check_stats(state, min_max, {"observation.state": {"min": torch.ones(8), "max": torch.ones(8)}})
+    # a feature type absent from the mapping is not normalised: it needs no stats
+    check_stats(features, min_max, {"observation.state": {"min": -torch.ones(8), "max": torch.ones(8)}})
 
 
 def test_identity_normalization_needs_no_stats_on_purpose(tiny_smolvlm):
@@ -443,6 +507,44 @@ def test_bad_saved_processors_fail_when_the_policy_loads(saved_with_processors, 
 
 def test_intact_saved_processors_load(saved_with_processors):
     SimVLAPolicy.from_pretrained(saved_with_processors)
+
+
+def test_saved_postprocessor_is_checked_without_a_preprocessor(saved_with_processors, tmp_path):
+    def edit(path):
+        (path / "policy_preprocessor.json").unlink()
+        _edit_stats(POST_STATS, lambda sd: {})(path)
+
+    with pytest.raises(ValueError, match="action.*missing"):
+        SimVLAPolicy.from_pretrained(corrupted_copy(saved_with_processors, tmp_path, edit))
+
+
+def _edit_normalizer_step(fn):
+    def edit(path):
+        spec = json.loads((path / "policy_preprocessor.json").read_text())
+        step = next(s for s in spec["steps"] if s.get("registry_name") == "normalizer_processor")
+        fn(step)
+        (path / "policy_preprocessor.json").write_text(json.dumps(spec))
+
+    return edit
+
+
+def test_saved_processors_are_checked_with_their_own_mapping_and_features(saved_with_processors, tmp_path):
+    """A normalizer saved with STATE → IDENTITY needs no state stats; one saved without a config falls
+    back to the policy's features and mapping, and then needs them."""
+    no_state_stats = _edit_stats(PRE_STATS, lambda sd: {k: v for k, v in sd.items() if "state" not in k})
+
+    def identity_state(path):
+        _edit_normalizer_step(lambda step: step["config"]["norm_map"].update(STATE="IDENTITY"))(path)
+        no_state_stats(path)
+
+    SimVLAPolicy.from_pretrained(corrupted_copy(saved_with_processors, tmp_path / "a", identity_state))
+
+    def no_config(path):
+        _edit_normalizer_step(lambda step: step.pop("config"))(path)
+        no_state_stats(path)
+
+    with pytest.raises(ValueError, match="observation.state.*missing"):
+        SimVLAPolicy.from_pretrained(corrupted_copy(saved_with_processors, tmp_path / "b", no_config))
 
 
 # --- paths ------------------------------------------------------------------------------------------------

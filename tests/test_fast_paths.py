@@ -39,7 +39,7 @@ def test_bf16_autocast_matches_fp32_within_bf16_tolerance(tiny_smolvlm):
 
 
 def test_compiled_head_matches_plain(tiny_smolvlm):
-    a, b = plain_and_fast_actions(tiny_smolvlm, compile_head=True)
+    a, b = plain_and_fast_actions(tiny_smolvlm, compile_model=True)
     assert torch.allclose(a, b, atol=1e-5)
 
 
@@ -177,5 +177,5 @@ def test_cuda_graph_refuses_cpu_and_compile(tiny_smolvlm):
     policy = SimVLAPolicy(make_config(tiny_smolvlm, cuda_graph=True)).eval()
     with pytest.raises(ValueError, match="cuda_graph=True needs the policy on a CUDA device"):
         policy.predict_action_chunk(make_batch())
-    with pytest.raises(ValueError, match="cuda_graph and compile_head are alternatives"):
-        make_config(tiny_smolvlm, cuda_graph=True, compile_head=True)
+    with pytest.raises(ValueError, match="cuda_graph and compile_model are alternatives"):
+        make_config(tiny_smolvlm, cuda_graph=True, compile_model=True)

@@ -5,7 +5,7 @@ import json
 
 import pytest
 import torch
-from conftest import make_batch, make_config, run_cli, tiny_policy_flags
+from conftest import make_batch, make_config, run_cli, tiny_policy_flags, train_two_steps
 from galaxea import GALAXEA_ACTION_KEYS, GALAXEA_STATE_KEYS, write_synthetic_galaxea
 
 from lerobot_policy_simvla import SimVLAPolicy
@@ -25,20 +25,25 @@ def merged(tmp_path_factory):
 
 
 def test_train_with_the_galaxea_preset_and_replay_eval(merged, tiny_florence2, tmp_path):
+    """On a copy edited by LeRobot's own dataset tool: the per-key layout must survive it."""
+    edited = tmp_path / "edited"
     run_cli(
-        "lerobot-train",
+        "lerobot-edit-dataset",
+        "--repo_id=local/galaxea",
+        f"--root={merged}",
+        "--new_repo_id=local/galaxea_edited",
+        f"--new_root={edited}",
+        "--operation.type=delete_episodes",
+        "--operation.episode_indices=[0]",
+    )
+    ckpt = train_two_steps(
+        tmp_path / "run",
         "--config_path=configs/simvla_galaxea_r1lite.json",
-        "--dataset.repo_id=local/galaxea",
-        f"--dataset.root={merged}",
+        "--dataset.repo_id=local/galaxea_edited",
+        f"--dataset.root={edited}",
         "--dataset.video_backend=pyav",
         *tiny_policy_flags(tiny_florence2),
-        "--steps=2",
-        "--batch_size=2",
-        "--num_workers=0",
-        "--wandb.enable=false",
-        f"--output_dir={tmp_path / 'run'}",
     )
-    ckpt = tmp_path / "run" / "checkpoints" / "last" / "pretrained_model"
     config = json.loads((ckpt / "config.json").read_text())
     assert (
         config["chunk_size"] == 30
@@ -54,9 +59,9 @@ def test_train_with_the_galaxea_preset_and_replay_eval(merged, tiny_florence2, t
         "lerobot-eval",
         f"--policy.path={ckpt}",
         "--env.type=dataset_replay",
-        "--env.repo_id=local/galaxea",
-        f"--env.root={merged}",
-        "--env.episodes=[2]",
+        "--env.repo_id=local/galaxea_edited",
+        f"--env.root={edited}",
+        "--env.episodes=[1]",
         "--eval.n_episodes=1",
         "--eval.batch_size=1",
         f"--output_dir={tmp_path / 'eval'}",

@@ -17,7 +17,7 @@ from galaxea import (
     write_synthetic_galaxea,
 )
 
-from lerobot_policy_simvla.action_layout import LAYOUT_FILE, read_layouts, split
+from lerobot_policy_simvla.action_layout import entry_names, layout_from_names, read_layouts, split
 from lerobot_policy_simvla.dataset_tools.merge_keys import merge, merge_dataset
 
 LENGTHS = (7, 5, 6)
@@ -58,6 +58,16 @@ STATE_ENTRY = [(k, GALAXEA_STATE_SHAPES[k]) for k in GALAXEA_STATE_KEYS]
 ACTION_ENTRY = [(k, GALAXEA_ACTION_SHAPES[k]) for k in GALAXEA_ACTION_KEYS]
 
 
+def layouts_of(root):
+    return read_layouts(json.loads((root / "meta/info.json").read_text())["features"], root)
+
+
+def test_layout_names_round_trip_and_reject_other_names():
+    assert layout_from_names(entry_names(ACTION_ENTRY)) == ACTION_ENTRY
+    for names in (None, [], ["x", "y"], ["shoulder_pan.pos"], ["action.a.1"], ["action.a.0", "action.a.2"]):
+        assert layout_from_names(names) is None, names
+
+
 def test_split_and_merge_are_exact_inverses():
     x = torch.randn(2, 5, 26, dtype=torch.float64)
     parts = split(x, ACTION_ENTRY)
@@ -77,19 +87,20 @@ def test_split_and_merge_are_exact_inverses():
 
 def test_layout_features_and_data(galaxea):
     src, dst = galaxea
-    layout = read_layouts(dst)
+    layout = layouts_of(dst)
     assert layout == {"observation.state": STATE_ENTRY, "action": ACTION_ENTRY}
-    assert read_layouts(src) is None
-    assert json.loads((dst / LAYOUT_FILE).read_text())["action"][0] == ["action.left_arm", 6]
+    assert layouts_of(src) is None
+    assert not (dst / "meta/simvla_key_layout.json").exists()  # the layout lives in the names only
 
     info = json.loads((dst / "meta/info.json").read_text())
     features = info["features"]
     assert not any(k in features for k in GALAXEA_STATE_KEYS + GALAXEA_ACTION_KEYS)
     assert features["observation.state"]["shape"] == [18]
     assert features["action"]["shape"] == [26]
-    assert features["action"]["names"][:7] == [f"left_arm_{i}" for i in range(6)] + ["right_arm_0"]
-    assert features["action"]["names"][12:14] == ["left_gripper_0", "right_gripper_0"]
-    assert features["action"]["names"][-1] == "chassis_velocities_5"
+    names = features["action"]["names"]
+    assert names[:7] == [f"action.left_arm.{i}" for i in range(6)] + ["action.right_arm.0"]
+    assert features["action"]["names"][12:14] == ["action.left_gripper.0", "action.right_gripper.0"]
+    assert features["action"]["names"][-1] == "action.chassis.velocities.5"
     assert "observation.state.chassis.imu" in features  # unmerged keys are kept
 
     # The merged columns are exactly the per-key columns concatenated; everything else is untouched.
@@ -210,7 +221,7 @@ def test_sources_are_never_modified(galaxea, tmp_path):
         merged, tmp_path / "again", ["observation.state"], ["action", "observation.state.chassis.imu"]
     )
     assert digest(merged) == before
-    assert read_layouts(tmp_path / "again")["action"] == [
+    assert layouts_of(tmp_path / "again")["action"] == [
         ("action", 26),
         ("observation.state.chassis.imu", 10),
     ]
@@ -236,4 +247,4 @@ def test_cli(galaxea, tmp_path):
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "action (7 dims)" in proc.stdout
-    assert read_layouts(tmp_path / "m")["action"] == [("action.left_arm", 6), ("action.left_gripper", 1)]
+    assert layouts_of(tmp_path / "m")["action"] == [("action.left_arm", 6), ("action.left_gripper", 1)]

@@ -57,7 +57,10 @@ DEFAULTS = {
     "dtype": ("bfloat16", "Table 7"),
     # the fast paths are opt-in: the plain path is the reference the paper's numbers come from
     "inference_autocast_bf16": (False, "fp32 at serving, as the authors"),
-    "compile_head": (False, "plain eager head"),
+    "compile_model": (False, "plain eager head"),
+    "compile_head": (None, "the old name of compile_model, kept so old configs load"),
+    "empty_cameras": (0, "LeRobot's (SmolVLA, pi0): every camera present"),
+    "rtc_config": (None, "plain receding horizon; lerobot-rollout --inference.type=rtc sets it"),
     "cuda_graph": (False, "plain eager head"),
     "gradient_checkpointing": (False, "plain backward"),
     "optimizer_fused": (False, "torch's default AdamW kernel"),
@@ -115,6 +118,9 @@ def test_the_optimizer_and_schedule_built_from_the_defaults(tiny_smolvlm):
     )
     assert policy.config.get_scheduler_preset() is None  # no warm-up, no scheduler
     assert type(preset).__name__ == "AdamWConfig" and "fused" not in vars(preset)  # not the fused kernel
+    assert SimVLAConfig(optimizer_eps=1e-6).get_optimizer_preset().eps == 1e-6  # passed, not defaulted
+    warmup = SimVLAConfig(scheduler_warmup_steps=1).get_scheduler_preset()  # Table 8: constant after warm-up
+    assert type(warmup).__name__ == "ConstantWithWarmupSchedulerConfig" and warmup.num_warmup_steps == 1
     cosine = SimVLAConfig(scheduler="cosine").get_scheduler_preset()  # the Table 6 ablation
     assert (cosine.num_warmup_steps, cosine.num_decay_steps, cosine.peak_lr, cosine.decay_lr) == (
         0,

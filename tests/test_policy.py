@@ -136,13 +136,31 @@ def test_vlm_freeze_steps_trains_only_action_encoder_decoder_first(tiny_smolvlm)
     policy = SimVLAPolicy(make_config(tiny_smolvlm, vlm_freeze_steps=1)).train()
     policy.forward(make_batch())[0].backward()
     trained = {n for n, p in policy.named_parameters() if p.grad is not None}
-    assert trained and all(
-        n.startswith(("model.head.action_encoder.", "model.head.action_decoder.")) for n in trained
-    )
+    io = ("model.head.action_encoder.", "model.head.action_decoder.")
+    assert trained == {n for n, _ in policy.named_parameters() if n.startswith(io)}  # both, and only them
     policy.zero_grad(set_to_none=True)  # one training step done: the warm-up is over
     policy.forward(make_batch())[0].backward()
     vlm = [p for n, p in policy.named_parameters() if n.startswith("model.vlm.")]
     assert vlm and all(p.grad is not None for p in vlm)
+
+
+def test_a_checkpoint_past_its_freeze_window_says_so_when_training_continues(tiny_smolvlm, caplog):
+    """Resume and --policy.path fine-tuning load alike, so the count continues: a fine-tune that expects
+    the window again is told how to get it (docs/reliability.md, review item 3)."""
+    import logging
+
+    policy = SimVLAPolicy(make_config(tiny_smolvlm, vlm_freeze_steps=2)).train()
+    policy.training_forward_passes.fill_(2)  # as loaded from a checkpoint trained exactly its window
+    with caplog.at_level(logging.WARNING):
+        policy.forward(make_batch())
+    assert "set --policy.vlm_freeze_steps=4" in caplog.text
+    assert all(p.requires_grad for p in policy.model.vlm.parameters())  # outside the window
+    for steps in (2, 0):  # a fresh policy inside its window, and no window at all: nothing to say
+        caplog.clear()
+        fresh = SimVLAPolicy(make_config(tiny_smolvlm, vlm_freeze_steps=steps)).train()
+        with caplog.at_level(logging.WARNING):
+            fresh.forward(make_batch())
+        assert "window is already over" not in caplog.text, steps
 
 
 def test_the_freeze_schedule_never_unfreezes_what_was_frozen_elsewhere(tiny_smolvlm):
@@ -167,12 +185,17 @@ def test_training_without_the_policy_param_groups_warns_about_the_vlm_lr(tiny_sm
         policy.forward(make_batch())
         policy.forward(make_batch())
     assert sum("full learning rate" in r.message for r in caplog.records) == 1
-    caplog.clear()
-    other = SimVLAPolicy(make_config(tiny_smolvlm)).train()
-    other.get_optim_params()
-    with caplog.at_level(logging.WARNING):
-        other.forward(make_batch())
-    assert not any("full learning rate" in r.message for r in caplog.records)
+    for other, why in [
+        (SimVLAPolicy(make_config(tiny_smolvlm)), "the VLM group was built"),
+        (SimVLAPolicy(make_config(tiny_smolvlm, freeze_vlm=True)), "the VLM does not train"),
+        (SimVLAPolicy(make_config(tiny_smolvlm, vlm_lr_multiplier=1.0)), "the VLM trains at lr anyway"),
+    ]:
+        caplog.clear()
+        if why == "the VLM group was built":
+            other.get_optim_params()
+        with caplog.at_level(logging.WARNING):
+            other.train().forward(make_batch())
+        assert not any("full learning rate" in r.message for r in caplog.records), why
 
 
 @pytest.mark.parametrize("conditioning", ["concat", "cross_attention", "adaln"])
@@ -256,11 +279,132 @@ def test_authors_pixel_path_is_pils_two_step_resize(tiny_smolvlm):
     for frame, out in zip(frames, ours, strict=True):
         pil = Image.fromarray(frame.permute(1, 2, 0).numpy()).resize((224, 224), Image.BILINEAR)
         expected = np.asarray(pil.resize((64, 64), Image.BILINEAR))
-        assert torch.equal(
-            (out * 255).round().to(torch.uint8).permute(1, 2, 0), torch.from_numpy(expected.copy())
-        )
+        assert torch.equal(out, torch.from_numpy(expected.copy()).permute(2, 0, 1).float() / 255)
     batch = make_batch(size=256) | {"observation.images.image": frames.float() / 255}
     authors = SimVLAPolicy(make_config(tiny_smolvlm, authors_resize_via=224)).prepare_inputs(batch).images
     plain = SimVLAPolicy(make_config(tiny_smolvlm)).prepare_inputs(batch).images
     assert authors.shape == plain.shape == (2, 2, 3, 64, 64)
     assert (authors - plain).abs().max() > 0.05
+
+
+def test_split_action_uses_the_recorded_layout_or_the_whole_action(tiny_smolvlm):
+    plain = SimVLAPolicy(make_config(tiny_smolvlm))
+    action = torch.arange(14.0).view(2, 7)
+    assert list(plain.split_action(action)) == ["action"] and torch.equal(
+        plain.split_action(action)["action"], action
+    )
+    merged = SimVLAPolicy(make_config(tiny_smolvlm, action_layout=[["action.arm", 6], ["action.gripper", 1]]))
+    parts = merged.split_action(action)
+    assert torch.equal(parts["action.arm"], action[:, :6]) and torch.equal(
+        parts["action.gripper"], action[:, 6:]
+    )
+
+
+def test_the_training_loss_masks_padding_and_reduces_per_sample(policy):
+    """As test_forward_reduction_none_and_uses_the_padding_mask, in training mode: each call is seeded by the
+    forward count, so fresh copies compare like for like."""
+    batch = make_batch()
+    batch["action_is_pad"][:, 5:] = True
+    fresh = lambda: copy.deepcopy(policy).train()  # noqa: E731
+    torch.manual_seed(0)
+    loss, _ = fresh().forward(batch)
+    torch.manual_seed(0)
+    unmasked, _ = fresh().forward(batch | {"action_is_pad": torch.zeros(2, 10, dtype=torch.bool)})
+    assert not torch.equal(loss, unmasked)
+    all_padded = batch | {"action_is_pad": torch.ones(2, 10, dtype=torch.bool)}
+    assert fresh().forward(all_padded)[0].item() == 0.0  # nothing left to regress
+    torch.manual_seed(0)
+    per_sample, info = fresh().forward(batch, reduction="none")
+    assert per_sample.shape == (2,) and info == {} and torch.allclose(per_sample.mean(), loss)
+
+
+def test_the_model_loss_is_a_mean_by_default(policy):
+    inputs = policy.prepare_inputs(make_batch())
+    actions, is_pad = policy.prepare_inputs.actions(make_batch(), 2)
+    assert policy.model.loss(inputs, actions, is_pad).shape == ()
+
+
+def test_training_forward_passes_count_one_per_training_forward(tiny_smolvlm):
+    policy = SimVLAPolicy(make_config(tiny_smolvlm)).train()
+    for _ in range(3):
+        policy.forward(make_batch())
+    policy.eval().forward(make_batch())  # validation passes are not counted
+    assert int(policy.training_forward_passes) == 3
+
+
+def test_save_pretrained_writes_the_given_state_dict(policy, tmp_path):
+    """lerobot-train saves the accelerator's unwrapped state dict, which may differ from the module's."""
+    from safetensors.torch import load_file
+
+    state = {k: v.clone() for k, v in policy.state_dict().items()}
+    state["model.head.norm.bias"] += 1.0
+    policy._save_pretrained(tmp_path, state_dict=state)
+    saved = load_file(tmp_path / "model.safetensors")
+    assert torch.equal(saved["model.head.norm.bias"], state["model.head.norm.bias"])
+
+
+def test_from_pretrained_passes_the_hub_options_on(saved_policy_dir, monkeypatch):
+    """A hub id goes through huggingface_hub with the caller's revision, cache and download options."""
+    calls = []
+
+    def snapshot_download(repo_id, **kwargs):
+        calls.append((repo_id, kwargs))
+        return str(saved_policy_dir)
+
+    monkeypatch.setattr("lerobot_policy_simvla.checkpoint.snapshot_download", snapshot_download)
+    SimVLAPolicy.from_pretrained("user/simvla")
+    SimVLAPolicy.from_pretrained(
+        "user/simvla", revision="v1", cache_dir="/c", force_download=True, local_files_only=True, token="t"
+    )
+    defaults = dict(revision=None, cache_dir=None, force_download=False, local_files_only=False, token=None)
+    given = dict(revision="v1", cache_dir="/c", force_download=True, local_files_only=True, token="t")
+    for (repo, kwargs), expected in zip(calls, [defaults, given], strict=True):
+        assert repo == "user/simvla" and {k: kwargs[k] for k in expected} == expected
+
+
+@pytest.fixture
+def saved_policy_dir(policy, tmp_path):
+    path = tmp_path / "saved"
+    policy.save_pretrained(path)
+    return path
+
+
+def test_gradient_checkpointing_only_when_asked_and_only_in_training(tiny_smolvlm, monkeypatch):
+    """Same math either way; checkpointing trades compute for memory, so it must not run when not asked."""
+    import lerobot_policy_simvla.action_head as action_head
+
+    calls = []
+    real = action_head.checkpoint
+    monkeypatch.setattr(action_head, "checkpoint", lambda *a, **k: calls.append(1) or real(*a, **k))
+    for flag, train, expect in [(False, True, False), (True, False, False), (True, True, True)]:
+        calls.clear()
+        policy = SimVLAPolicy(make_config(tiny_smolvlm, gradient_checkpointing=flag)).train(train)
+        policy.forward(make_batch())
+        assert bool(calls) == expect, (flag, train)
+
+
+def test_the_vlm_keeps_activations_only_when_some_vlm_weight_trains(tiny_smolvlm):
+    for freeze, train, expect in [(False, True, True), (True, True, False), (False, False, False)]:
+        policy = SimVLAPolicy(make_config(tiny_smolvlm, freeze_vlm=freeze)).train(train)
+        grad_modes = []
+
+        def recording(*a, original=policy.model.vlm.encode, modes=grad_modes):
+            modes.append(torch.is_grad_enabled())
+            return original(*a)
+
+        policy.model.vlm.encode = recording
+        if train:
+            policy.forward(make_batch())
+        else:
+            policy.predict_action_chunk(make_batch())
+        assert grad_modes == [expect], (freeze, train)
+
+
+def test_the_heads_context_mask_hides_the_text_padding(policy):
+    """The fix that matters for SmolVLM (a causal LM padded on the right): the head never attends pads."""
+    inputs = policy.prepare_inputs(make_batch())
+    ctx = policy.model.encode(inputs)
+    h, text = policy.config.chunk_size, inputs.text_mask
+    assert ctx.mask is not None and ctx.mask[:, :h].all()  # the action tokens
+    assert torch.equal(ctx.mask[:, -text.shape[1] :], text)  # real text tokens only
+    assert not text.all()  # the instructions are shorter than tokenizer_max_length: pads exist

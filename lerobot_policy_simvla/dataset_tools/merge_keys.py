@@ -6,8 +6,8 @@ body part (e.g. Galaxea's `action.left_arm`, `action.left_gripper`, ...) cannot 
 directly. `merge_dataset` rewrites such a dataset so that an ordered list of keys becomes one
 `observation.state` column and another becomes one `action` column. Statistics are per
 dimension, so the merged stats are the per-key stats concatenated: per-key normalization is
-preserved exactly. The key layout is saved in `meta/simvla_key_layout.json` (see
-`lerobot_policy_simvla.action_layout`) so predictions can be split back per key.
+preserved exactly. The key layout is kept in the merged features' names, "<source key>.<i>" (see
+`lerobot_policy_simvla.action_layout`), so predictions can be split back per key.
 
 CLI: simvla-merge-keys --src DIR --dst DIR --state-keys a,b --action-keys c,d
 """
@@ -23,25 +23,16 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ..action_layout import LAYOUT_FILE, Layout
+from ..action_layout import LEGACY_LAYOUT_FILE, Layout, entry_names
 
 STATE = "observation.state"
 ACTION = "action"
 FLOAT_DTYPES = ("float16", "float32", "float64")
 
 # Paths the merge writes itself; the rest is carried over unchanged.
-_REWRITTEN = ("data", "meta/info.json", "meta/stats.json", "meta/episodes", LAYOUT_FILE)
+_REWRITTEN = ("data", "meta/info.json", "meta/stats.json", "meta/episodes", LEGACY_LAYOUT_FILE)
 # Media folders carried over as hard links (large; lerobot never writes into an existing video file).
 _LINKED = ("videos", "images")
-
-
-def _layout_json(layout: dict[str, Layout]) -> str:
-    """{"observation.state": [[key, dim], ...], "action": [...]}, one [key, dim] per line."""
-    groups = []
-    for target, entry in layout.items():
-        pairs = ",\n".join(f"    {json.dumps([key, dim])}" for key, dim in entry)
-        groups.append(f"  {json.dumps(target)}: [\n{pairs}\n  ]")
-    return "{\n" + ",\n".join(groups) + "\n}\n"
 
 
 def merge(parts: Mapping, entry: Layout):
@@ -60,14 +51,6 @@ def merge(parts: Mapping, entry: Layout):
     import torch
 
     return torch.cat(values, dim=-1)
-
-
-def _short_name(key: str) -> str:
-    for prefix in (STATE + ".", "observation.", ACTION + "."):
-        if key.startswith(prefix):
-            key = key[len(prefix) :]
-            break
-    return key.replace(".", "_")
 
 
 def _resolve_groups(features: dict, state_keys: Sequence[str], action_keys: Sequence[str]) -> dict:
@@ -112,7 +95,7 @@ def _merged_features(features: dict, layout: dict) -> dict:
             target = first_source[key]
             entry = layout[target]
             dtype = np.result_type(*[features[k]["dtype"] for k, _ in entry]).name
-            names = [f"{_short_name(k)}_{i}" for k, dim in entry for i in range(dim)]
+            names = entry_names(entry)  # the layout travels in the names (action_layout.py)
             merged[target] = {"dtype": dtype, "shape": [len(names)], "names": names}
         elif key not in sources:
             merged[key] = ft
@@ -290,7 +273,6 @@ def merge_dataset(
     (dst / "meta/info.json").write_text(
         json.dumps({**info, "features": features}, indent=4, ensure_ascii=False)
     )
-    (dst / LAYOUT_FILE).write_text(_layout_json(layout))
     return LeRobotDatasetMetadata(repo_id or f"local/{dst.name}", root=dst)
 
 

@@ -314,12 +314,12 @@ class DatasetReplayEnvConfig(EnvConfig):
         """One task per episode. Always synchronous: replay does no simulation, and every sub-env must
         report into the same in-process `ReplayReport`."""
         meta = self._meta()
-        layout = read_layouts(meta.root)
+        layout = read_layouts(meta.features, meta.root) or {}
         action_dim = self.features[ACTION].shape[0]
-        entry = layout[ACTION] if layout else [(ACTION, action_dim)]
+        entry = layout.get(ACTION, [(ACTION, action_dim)])
         if sum(dim for _, dim in entry) != action_dim:
             raise ValueError(
-                f"meta/simvla_key_layout.json covers {entry}, but 'action' has {action_dim} dims."
+                f"the dataset's action layout covers {entry}, but 'action' has {action_dim} dims."
             )
         report = ReplayReport(self._metrics_file(), entry, self.repo_id, str(meta.root))
 

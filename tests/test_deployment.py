@@ -1,0 +1,216 @@
+"""Deployment paths (docs/deployment.md): Real-Time Chunking, LoRA fine-tuning, absent cameras, the
+compile flag rollout sets, and the model card. The real lerobot-rollout runs are in test_rollout.py, the
+async policy server in test_policy_server.py."""
+
+import json
+
+import pytest
+import torch
+from conftest import make_batch, make_config, run_cli, tiny_policy_flags, train_two_steps
+from lerobot.policies.rtc.configuration_rtc import RTCConfig
+
+from lerobot_policy_simvla import SimVLAConfig, SimVLAPolicy
+
+
+def tiny_policy(vlm_dir, **overrides) -> SimVLAPolicy:
+    torch.manual_seed(0)
+    return SimVLAPolicy(make_config(vlm_dir, **overrides)).eval()
+
+
+def enable_rtc(policy: SimVLAPolicy, **rtc) -> SimVLAPolicy:
+    """What lerobot-rollout --inference.type=rtc does to a loaded policy."""
+    policy.config.rtc_config = RTCConfig(**rtc)
+    policy.init_rtc_processor()
+    return policy
+
+
+# --- Real-Time Chunking ---------------------------------------------------------------------------------
+def rtc_distances(policy: SimVLAPolicy, delay: int) -> tuple[float, float]:
+    """Mean |new chunk's first `delay` actions − previous chunk's leftover|, guided and unguided, at one
+    observation and one noise; the leftover is 2-D (T, d_a), as lerobot-rollout's queue hands it over."""
+    batch = make_batch(batch_size=1)
+    previous = policy.predict_action_chunk(batch, noise=torch.randn(1, 10, 7))
+    leftover = previous[0, 5:]  # the 5 actions not executed (n_action_steps = 5)
+    noise = torch.randn(1, 10, 7)
+    unguided = policy.predict_action_chunk(batch, noise=noise)
+    enable_rtc(policy, execution_horizon=5)
+    guided = policy.predict_action_chunk(
+        batch, noise=noise, inference_delay=delay, prev_chunk_left_over=leftover
+    )
+    far = (unguided[0, :delay] - leftover[:delay]).abs().mean().item()
+    near = (guided[0, :delay] - leftover[:delay]).abs().mean().item()
+    return near, far
+
+
+@pytest.mark.parametrize("compile_model", [False, True])
+def test_rtc_guidance_pulls_the_delayed_actions_onto_the_leftover(tiny_smolvlm, compile_model):
+    policy = tiny_policy(tiny_smolvlm, compile_model=compile_model)
+    assert policy.supports_rtc()
+    near, far = rtc_distances(policy, delay=2)
+    print(
+        f"RTC distance to the leftover (compile_model={compile_model}): guided {near:.4f}, unguided {far:.4f}"
+    )
+    assert near * 10 < far, (near, far)
+
+
+def test_rtc_off_or_without_a_leftover_gives_the_plain_actions(tiny_smolvlm):
+    policy, batch, noise = tiny_policy(tiny_smolvlm), make_batch(), torch.randn(2, 10, 7)
+    plain = policy.predict_action_chunk(batch, noise=noise)
+    assert policy.rtc_processor is None
+    enable_rtc(policy, enabled=False)
+    off = policy.predict_action_chunk(
+        batch, noise=noise, inference_delay=2, prev_chunk_left_over=plain[:, 5:]
+    )
+    enable_rtc(policy)
+    first_chunk = policy.predict_action_chunk(
+        batch, noise=noise, inference_delay=0, prev_chunk_left_over=None
+    )
+    assert torch.equal(off, plain) and torch.equal(first_chunk, plain)
+
+
+def test_rtc_refuses_select_action_and_cuda_graph(tiny_smolvlm):
+    policy = enable_rtc(tiny_policy(tiny_smolvlm))
+    with pytest.raises(ValueError, match="select_action does not run Real-Time Chunking"):
+        policy.select_action(make_batch())
+    with pytest.raises(ValueError, match="cuda_graph=True cannot run with Real-Time Chunking"):
+        make_config(tiny_smolvlm, cuda_graph=True, rtc_config=RTCConfig())
+    with pytest.raises(ValueError, match="execution_horizon=20 exceeds chunk_size=10"):
+        enable_rtc(tiny_policy(tiny_smolvlm), execution_horizon=20)
+    graphed = SimVLAPolicy(make_config(tiny_smolvlm, cuda_graph=True))
+    with pytest.raises(ValueError, match="cuda_graph=True cannot run with Real-Time Chunking"):
+        enable_rtc(graphed)
+
+
+# --- one compile flag -----------------------------------------------------------------------------------
+def test_compile_model_is_the_flag_and_old_configs_with_compile_head_load(tiny_smolvlm, tmp_path):
+    policy = tiny_policy(tiny_smolvlm, compile_model=True)
+    assert policy.model.inference_velocity is not policy.model.head.velocity  # compiled
+    config = make_config(tiny_smolvlm)
+    config.save_pretrained(tmp_path)
+    saved = json.loads((tmp_path / "config.json").read_text())
+    saved["compile_head"] = True  # as configs were written before the rename
+    del saved["compile_model"]
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    loaded = SimVLAConfig.from_pretrained(tmp_path)
+    assert loaded.compile_model is True and loaded.compile_head is None
+
+
+# --- cameras absent from an observation ----------------------------------------------------------------
+def test_absent_views_are_blank_and_masked_out_of_the_vlm(tiny_smolvlm):
+    batch = make_batch()
+    del batch["observation.images.image2"]
+    with pytest.raises(KeyError, match="--policy.empty_cameras=1"):
+        tiny_policy(tiny_smolvlm).prepare_inputs(batch)
+    policy = tiny_policy(tiny_smolvlm, empty_cameras=1)
+    assert policy.config.cameras == [
+        "observation.images.image",
+        "observation.images.image2",
+        "observation.images.empty_camera_0",
+    ]
+    inputs = policy.prepare_inputs(batch)  # image2 absent, the placeholder always
+    assert inputs.image_mask.tolist() == [[True, False, False]] * 2
+    # The VLM's tokens for the present view and the text do not depend on what the blank views hold.
+    vlm = policy.model.vlm
+    noisy = inputs.images.clone()
+    noisy[:, 1:] = torch.randn_like(noisy[:, 1:])
+    z, mask = vlm.encode(inputs.images, inputs.image_mask, inputs.input_ids, inputs.text_mask)
+    z_noisy, _ = vlm.encode(noisy, inputs.image_mask, inputs.input_ids, inputs.text_mask)
+    assert torch.allclose(z[mask], z_noisy[mask], atol=1e-5)
+    per_view = (mask.shape[1] - inputs.input_ids.shape[1]) // 3
+    assert mask[:, :per_view].all() and not mask[:, per_view : 3 * per_view].any()  # the head's mask too
+
+
+def test_train_and_predict_with_a_camera_missing(tiny_smolvlm):
+    policy = tiny_policy(tiny_smolvlm, empty_cameras=1).train()
+    batch = make_batch()
+    del batch["observation.images.image2"]
+    loss, _ = policy.forward(batch)
+    loss.backward()
+    assert torch.isfinite(loss)
+    assert policy.model.head.action_encoder.weight.grad.abs().sum() > 0
+    actions = policy.eval().predict_action_chunk(batch)
+    assert actions.shape == (2, 10, 7) and torch.isfinite(actions).all()
+    with pytest.raises(KeyError, match="at least one camera must be present"):
+        policy.predict_action_chunk({k: v for k, v in batch.items() if "image" not in k})
+
+
+# --- model card -----------------------------------------------------------------------------------------
+def test_model_card_names_the_vlm_as_base_model_and_describes_the_head(tiny_smolvlm, monkeypatch):
+    monkeypatch.setattr("huggingface_hub.ModelCard.validate", lambda self, *a, **k: None)  # an online service
+    policy = tiny_policy(tiny_smolvlm)
+    card = policy.generate_model_card("local/tiny", "simvla", None, ["libero"])
+    assert card.data.base_model is None  # the VLM came from a local folder: no hub model to name
+    policy.config.vlm_model_name = "HuggingFaceTB/SmolVLM-500M-Instruct"
+    card = policy.generate_model_card("local/tiny", "simvla", None, ["libero"])
+    assert card.data.base_model == "HuggingFaceTB/SmolVLM-500M-Instruct"
+    assert "base_model: HuggingFaceTB/SmolVLM-500M-Instruct" in str(card)  # the card's YAML header
+    assert {"robotics", "lerobot", "simvla", "libero"} <= set(card.data.tags)
+    head_params = sum(p.numel() for p in policy.model.head.parameters())
+    assert f"({head_params / 1e6:.1f} M params)" in card.text and "concat, hidden 32, depth 2" in card.text
+
+
+def test_model_card_keeps_lerobots_card_and_adds_simvlas(tiny_smolvlm, tiny_dataset, monkeypatch):
+    """LeRobot's card (license, dataset, training table) with SimVLA's section appended, not replacing it."""
+    from types import SimpleNamespace
+
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+
+    monkeypatch.setattr("huggingface_hub.ModelCard.validate", lambda self, *a, **k: None)
+    train = SimpleNamespace(steps=12345, batch_size=7, seed=3, optimizer=None)
+    meta = LeRobotDatasetMetadata("local/tiny", root=tiny_dataset)
+    card = tiny_policy(tiny_smolvlm).generate_model_card(
+        "local/tiny", "simvla", "mit", None, cfg=train, dataset_meta=meta
+    )
+    assert card.data.license == "mit" and card.data.datasets == "local/tiny"
+    assert "| Training steps | 12345 |" in card.text  # LeRobot's part, from cfg
+    assert f"**Episodes:** {meta.total_episodes}" in card.text  # LeRobot's part, from dataset_meta
+    assert "## SimVLA" in card.text and "(idefics3)" in card.text and "`local/tiny`" in card.text
+
+
+# --- LoRA / PEFT ----------------------------------------------------------------------------------------
+def test_lora_defaults_target_attention_and_train_the_action_io_fully(tiny_smolvlm, tmp_path):
+    policy = tiny_policy(tiny_smolvlm, vlm_freeze_steps=1)
+    policy.config.pretrained_path = str(tmp_path)  # PEFT refuses to wrap a policy trained from scratch
+    peft_policy = policy.wrap_with_peft(peft_cli_overrides={"method_type": "LORA", "r": 4})
+    trainable = {n for n, p in peft_policy.named_parameters() if p.requires_grad}
+    assert any("text_model" in n and "q_proj.lora_A" in n for n in trainable)
+    assert any("head.blocks.0.attn.qkv.lora_A" in n for n in trainable)
+    assert not any("vision_model" in n for n in trainable)
+    assert any("action_encoder.modules_to_save" in n for n in trainable)
+    assert not any("lora" not in n and "modules_to_save" not in n for n in trainable)  # base frozen
+    # The freeze schedule (vlm_freeze_steps=1) pauses the adapters for one step, then restores exactly
+    # what PEFT made trainable: never a frozen base weight.
+    peft_policy.train()
+    for _ in range(2):
+        peft_policy.forward(make_batch())
+    assert {n for n, p in peft_policy.named_parameters() if p.requires_grad} == trainable
+
+
+def test_lerobot_train_lora_then_lerobot_eval_loads_the_adapter(
+    trained_checkpoint, tiny_dataset, tiny_smolvlm, tmp_path
+):
+    adapter = train_two_steps(
+        tmp_path / "lora",
+        f"--policy.path={trained_checkpoint}",
+        *[f for f in tiny_policy_flags(tiny_smolvlm) if f.startswith(("--policy.device", "--policy.push"))],
+        "--peft.method_type=LORA",
+        "--peft.r=4",
+        "--dataset.repo_id=local/tiny",
+        f"--dataset.root={tiny_dataset}",
+    )
+    assert (adapter / "adapter_config.json").is_file() and (adapter / "adapter_model.safetensors").is_file()
+    adapter_config = json.loads((adapter / "adapter_config.json").read_text())
+    assert set(adapter_config["modules_to_save"]) == {"action_encoder", "action_decoder", "context_proj"}
+    run_cli(
+        "lerobot-eval",
+        f"--policy.path={adapter}",
+        "--policy.device=cpu",
+        "--env.type=dataset_replay",
+        "--env.repo_id=local/tiny",
+        f"--env.root={tiny_dataset}",
+        "--env.episodes=[1]",
+        "--eval.n_episodes=1",
+        "--eval.batch_size=1",
+        f"--output_dir={tmp_path / 'eval'}",
+    )
+    assert json.loads((tmp_path / "eval" / "eval_info.json").read_text())["overall"]["n_episodes"] == 1

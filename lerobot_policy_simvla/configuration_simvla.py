@@ -191,16 +191,20 @@ class SimVLAConfig(PreTrainedConfig):
             )
         self.check_rtc()
 
+    @property
+    def rtc_enabled(self) -> bool:
+        return self.rtc_config is not None and self.rtc_config.enabled
+
     def check_rtc(self) -> None:
         """Also called when lerobot-rollout sets rtc_config on a loaded policy."""
         rtc = self.rtc_config
-        if rtc is not None and rtc.enabled and rtc.execution_horizon > self.chunk_size:
+        if self.rtc_enabled and rtc.execution_horizon > self.chunk_size:
             raise ValueError(
                 f"RTC execution_horizon={rtc.execution_horizon} exceeds chunk_size={self.chunk_size}: the "
                 "previous chunk's leftover is cut to the horizon and must fit in one chunk; set "
                 f"--inference.rtc.execution_horizon={self.chunk_size} or less"
             )
-        if self.cuda_graph and rtc is not None and rtc.enabled:
+        if self.cuda_graph and self.rtc_enabled:
             raise ValueError(
                 "cuda_graph=True cannot run with Real-Time Chunking (the graphed Euler step has no RTC "
                 "guidance, and it is unverified without a GPU): leave --policy.cuda_graph off, or use "
@@ -213,25 +217,27 @@ class SimVLAConfig(PreTrainedConfig):
         return [f"{EMPTY_CAMERA_PREFIX}{i}" for i in range(self.empty_cameras)]
 
     @property
-    def cameras(self) -> list[str]:
-        """The views in the order the VLM sees them; the empty-camera placeholders come last."""
-        if self.camera_keys is not None:
-            real = list(self.camera_keys)
-        else:
-            real = [
-                k
-                for k, ft in self.input_features.items()
-                if ft.type is FeatureType.VISUAL and k not in self.empty_camera_keys
-            ]
-        return real + self.empty_camera_keys
-
-    def validate_features(self) -> None:
-        """Called by the policy: fail early, naming what is missing and how to fix it."""
-        visual = [
+    def visual_features(self) -> list[str]:
+        """The dataset's/env's camera features, without the empty-camera placeholders."""
+        return [
             k
             for k, ft in self.input_features.items()
             if ft.type is FeatureType.VISUAL and k not in self.empty_camera_keys
         ]
+
+    @property
+    def real_cameras(self) -> list[str]:
+        """The cameras an observation provides, in the order the VLM sees them."""
+        return list(self.camera_keys) if self.camera_keys is not None else self.visual_features
+
+    @property
+    def cameras(self) -> list[str]:
+        """Every view slot of the VLM: the real cameras, then the empty-camera placeholders."""
+        return self.real_cameras + self.empty_camera_keys
+
+    def validate_features(self) -> None:
+        """Called by the policy: fail early, naming what is missing and how to fix it."""
+        visual = self.visual_features
         if not visual:
             raise ValueError(
                 "SimVLA needs at least one camera (a VISUAL input feature); the dataset/env has none"
@@ -240,7 +246,7 @@ class SimVLAConfig(PreTrainedConfig):
             self.input_features[key] = PolicyFeature(
                 type=FeatureType.VISUAL, shape=self.input_features[visual[0]].shape
             )
-        for cam in self.cameras[: len(self.cameras) - self.empty_cameras]:
+        for cam in self.real_cameras:
             if cam not in visual:
                 raise ValueError(
                     f"camera_keys lists {cam!r}, which is not a camera input feature; available: "

@@ -90,7 +90,7 @@ class InputPreparer:
                 'with --rename_map=\'{"<env key>": "<policy key>"}\' or drop the extra camera'
             )
         size, views, present = self.config.image_size, [], []
-        real = [c for c in self.config.cameras if c not in self.config.empty_camera_keys]
+        real = self.config.real_cameras
         absent = [c for c in real if c not in batch]
         if len(absent) > self.config.empty_cameras or len(absent) == len(real):
             given = sorted(k for k in batch if k.startswith("observation.image"))

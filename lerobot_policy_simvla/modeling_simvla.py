@@ -159,9 +159,6 @@ class SimVLAPolicy(PreTrainedPolicy):
         self.config.check_rtc()
         self.rtc_processor = RTCProcessor(self.config.rtc_config) if self.config.rtc_config else None
 
-    def _rtc_enabled(self) -> bool:
-        return self.config.rtc_config is not None and self.config.rtc_config.enabled
-
     def get_optim_params(self) -> list[dict]:
         """Two groups: the VLM at lr × vlm_lr_multiplier (T6), everything else at lr."""
         vlm = [p for p in self.model.vlm.parameters() if p.requires_grad]
@@ -220,7 +217,7 @@ class SimVLAPolicy(PreTrainedPolicy):
                 inputs,
                 noise.float().to(device),
                 rtc_processor=self.rtc_processor,
-                rtc_enabled=self._rtc_enabled(),
+                rtc_enabled=self.config.rtc_enabled,
                 inference_delay=inference_delay,
                 prev_chunk_left_over=prev_chunk_left_over,
                 execution_horizon=execution_horizon,
@@ -230,7 +227,7 @@ class SimVLAPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
         """Receding horizon: predict a chunk, execute its first n_action_steps, then re-plan."""
-        if self._rtc_enabled():
+        if self.config.rtc_enabled:
             raise ValueError(
                 "select_action does not run Real-Time Chunking: RTC needs the previous chunk's leftover, "
                 "which lerobot-rollout --inference.type=rtc passes to predict_action_chunk; disable "

@@ -275,10 +275,14 @@ class SimplerWidowXEnv(gym.Env):
             frame = np.asarray(Image.fromarray(frame).resize((width, height), Image.Resampling.LANCZOS))
         return {"pixels": {self.camera_name: frame}, "agent_pos": self.state()}
 
+    def _ee_in_base(self):
+        """The end effector's pose in the robot base frame (a ManiSkill Pose, batch of one scene)."""
+        robot = self.maniskill_env.agent.robot
+        return robot.pose.inv() * robot.links_map[EE_LINK].pose
+
     def state(self) -> np.ndarray:
         """The Bridge proprio of the current sim state (see `bridge_state`)."""
-        robot = self.maniskill_env.agent.robot
-        ee = robot.pose.inv() * robot.links_map[EE_LINK].pose
+        robot, ee = self.maniskill_env.agent.robot, self._ee_in_base()
         qpos = robot.get_qpos()[0].cpu().numpy()[self._finger_idx]
         limits = robot.get_qlimits()[0].cpu().numpy()[self._finger_idx]
         opening = np.clip((qpos - limits[:, 0]) / (limits[:, 1] - limits[:, 0]), 0.0, 1.0).mean()
@@ -286,8 +290,7 @@ class SimplerWidowXEnv(gym.Env):
 
     def ee_pose_in_base(self) -> tuple[np.ndarray, np.ndarray]:
         """(position, rotation matrix) of the end effector in the robot base frame."""
-        robot = self.maniskill_env.agent.robot
-        ee = robot.pose.inv() * robot.links_map[EE_LINK].pose
+        ee = self._ee_in_base()
         return ee.p[0].cpu().numpy().astype(np.float64), quat_wxyz_to_matrix(ee.q[0].cpu().numpy())
 
     def reset(self, *, seed=None, options=None):

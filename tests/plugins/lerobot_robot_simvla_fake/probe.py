@@ -32,7 +32,7 @@ def install_chunk_probe(path: str) -> None:
             "prev_len": None if prev is None else int(prev.shape[-2]),
             "shape": list(chunk.shape),
             "finite": bool(chunk.isfinite().all()),
-            "rtc_enabled": self.config.rtc_config is not None and self.config.rtc_config.enabled,
+            "rtc_enabled": self.config.rtc_enabled,
         }
         if prev is not None and delay:
             d = min(delay, prev.shape[-2], chunk.shape[-2])

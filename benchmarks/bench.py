@@ -63,10 +63,14 @@ SIMVLA_VARIANTS = {
     "SimVLA-S prefix-cache": dict(head_size="small", context_attends_actions=False),
     "SimVLA-L": dict(head_size="large"),
     "SimVLA-L prefix-cache": dict(head_size="large", context_attends_actions=False),
+    "SimVLA-S compiled": dict(head_size="small", compile_model=True),  # VLM encode + velocity, inductor
+    "SimVLA-L compiled": dict(head_size="large", compile_model=True),
     "SimVLA-S cuda-graph": dict(head_size="small", cuda_graph=True),  # --device cuda only
     "SimVLA-L cuda-graph": dict(head_size="large", cuda_graph=True),
 }
 CUDA_ONLY = {lb for lb, overrides in SIMVLA_VARIANTS.items() if overrides.get("cuda_graph")}
+# A graph replay or compiled kernels dispatch no aten ops for the FLOP counter: those rows use the model.
+NOT_COUNTED = CUDA_ONLY | {lb for lb, overrides in SIMVLA_VARIANTS.items() if overrides.get("compile_model")}
 BASELINES = ("SmolVLA", "X-VLA")
 # Training-memory options (`--memory-options`), each a set of SimVLA config overrides; same math.
 MEMORY_OPTIONS = {
@@ -336,7 +340,7 @@ def set_bf16(label: str, policy) -> str:
     """Switch a built policy to its bf16 inference mode; returns how."""
     if label in SIMVLA_VARIANTS:
         policy.config.inference_autocast_bf16 = True
-        return "autocast (inference_autocast_bf16)"
+        return "weights cast to bf16 at the first chunk (inference_autocast_bf16)"
     if label == "X-VLA":
         policy.config.dtype = "bfloat16"
         policy.model._apply_dtype()
@@ -373,7 +377,22 @@ def gemm_gflops(device: str, n: int = 2048) -> dict[str, dict[str, float]]:
 # ====================================================================================================
 # Inference
 # ====================================================================================================
-def run_inference(labels, device, assets, repeats, log) -> dict:
+def top_ops(fn, n: int = 8) -> str:
+    """torch.profiler's top ops of one call by self CPU time (compiled code shows as its fused kernels)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        fn()
+    events = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
+    total = sum(e.self_cpu_time_total for e in events)
+    lines = ["| op | self CPU ms | % | calls |", "|---|---|---|---|"]
+    for e in events[:n]:
+        ms, share = e.self_cpu_time_total / 1e3, 100 * e.self_cpu_time_total / total
+        lines.append(f"| `{e.key[:70]}` | {ms:.0f} | {share:.0f} % | {e.count} |")
+    return "\n".join(lines)
+
+
+def run_inference(labels, device, assets, repeats, log, profile=()) -> dict:
     rows = {}
     policies = {}
     raw = raw_observation(1)
@@ -421,7 +440,7 @@ def run_inference(labels, device, assets, repeats, log) -> dict:
             row = rows[label]
             if precision == "bf16":
                 row["bf16_mode"] = set_bf16(label, policies[label][0])
-            if precision == "fp32" and label not in CUDA_ONLY:  # a graph replay dispatches no ops to count
+            if precision == "fp32" and label not in NOT_COUNTED:
                 flops, out = counted_flops(lambda label=label: chunk(label))
                 row["flop_counted"] = flops
             else:
@@ -444,6 +463,8 @@ def run_inference(labels, device, assets, repeats, log) -> dict:
                 "max_s": max(times[label]),
                 "all_s": times[label],
             }
+        for label in (lb for lb in profile if lb in labels):
+            rows[label].setdefault("profile", {})[precision] = top_ops(lambda label=label: chunk(label))
     policies.clear()
     gc.collect()
     return rows
@@ -721,6 +742,9 @@ def main(argv=None):
     )
     parser.add_argument("--skip-train", action="store_true")
     parser.add_argument(
+        "--rows", default=None, help="comma-separated row labels to run (default: all; SmolVLA always runs)"
+    )
+    parser.add_argument(
         "--memory-options",
         action="store_true",
         help=f"only training: {PAPER_DEFAULT} at batch {TRAIN_BATCH} in fp32 and bf16 with every "
@@ -732,6 +756,26 @@ def main(argv=None):
         default=19.0,
         help="CPU: a training subprocess above this RSS (or 90 %% of free memory) stops as OOM",
     )
+    parser.add_argument(
+        "--profile",
+        default="SimVLA-L,SimVLA-L compiled",
+        help="rows whose predict path gets a torch.profiler table of top ops (comma-separated; '' for none)",
+    )
+    parser.add_argument(
+        "--rollout",
+        action="store_true",
+        help="only the robot's view: real lerobot-rollout runs (sync, RTC) on the fake robot (rollout.py)",
+    )
+    parser.add_argument(
+        "--fsdp",
+        action="store_true",
+        help=f"only training memory per process: {PAPER_DEFAULT} sharded with FSDP (fsdp_memory.py)",
+    )
+    parser.add_argument("--world-size", type=int, default=2, help="--fsdp: processes")
+    parser.add_argument("--batch", type=int, default=TRAIN_BATCH, help="--fsdp: batch per process")
+    parser.add_argument("--checkpointing", action="store_true", help="--fsdp: gradient checkpointing")
+    parser.add_argument("--fps", type=int, default=10, help="--rollout: control rate")
+    parser.add_argument("--duration", type=float, default=40.0, help="--rollout: seconds per run")
     parser.add_argument("--json", type=Path, default=None, help="also write every measurement here")
     parser.add_argument("--_train-worker", dest="train_worker", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -745,6 +789,11 @@ def main(argv=None):
     if args.memory_options and args.skip_train:
         parser.error("--memory-options only trains: drop --skip-train")
     labels = [lb for lb in [*SIMVLA_VARIANTS, *BASELINES] if lb not in CUDA_ONLY or args.device == "cuda"]
+    if args.rows:
+        wanted = {*args.rows.split(","), "SmolVLA"}  # the reference of every ratio
+        if unknown := wanted - set(labels):
+            parser.error(f"--rows: unknown {sorted(unknown)}; choose from {labels}")
+        labels = [lb for lb in labels if lb in wanted]
     not_trained = {
         lb: "trains like its concat row (same layers and tokens, only the attention mask differs)"
         for lb in labels
@@ -771,12 +820,49 @@ def main(argv=None):
     info = machine_info(args.device)
     info["load_avg_start"] = os.getloadavg()
     log(f"machine: {info}")
+    if args.fsdp:
+        import fsdp_memory
+
+        with tempfile.TemporaryDirectory(prefix="simvla_fsdp_") as tmp:
+            assets = build_assets(Path(tmp))
+            results = fsdp_memory.run(
+                assets, Path(tmp), args.world_size, args.batch, args.checkpointing, args.mem_cap_gb, log
+            )
+        print(
+            f"\n{PAPER_DEFAULT} training step, batch {args.batch} per process, bf16 autocast, AdamW preset"
+            f"{', gradient checkpointing' if args.checkpointing else ''}; 1 process, then {args.world_size} "
+            f"under FSDP FULL_SHARD (gloo); {info['cpu']}, torch {info['torch']}\n"
+        )
+        print(fsdp_memory.table(results))
+        if args.json:
+            args.json.write_text(json.dumps({"machine": info, "fsdp": results}, indent=1, default=str))
+        return
+    if args.rollout:
+        import rollout
+
+        with tempfile.TemporaryDirectory(prefix="simvla_rollout_") as tmp:
+            assets = build_assets(Path(tmp))
+            results = rollout.run(assets, Path(tmp), args.fps, args.duration, log)
+        info["load_avg_end"] = os.getloadavg()
+        print(
+            f"\nlerobot-rollout on the fake robot at {args.fps} fps for {args.duration:.0f} s per run, "
+            f"random weights at real size, {info['cpu']}, {info['cores']} cores, torch {info['torch']}; "
+            f"load avg start {info['load_avg_start'][0]:.1f}, end {info['load_avg_end'][0]:.1f}\n"
+        )
+        print(rollout.table(results, args.fps))
+        if args.json:
+            rows = {" ".join(k): v for k, v in results.items()}
+            args.json.write_text(json.dumps({"machine": info, "rollout": rows}, indent=1, default=str))
+        return
     gemm_start = gemm_gflops(args.device)
     log(f"GEMM 2048³: {gemm_start}")
     with tempfile.TemporaryDirectory(prefix="simvla_bench_") as tmp:
         assets = build_assets(Path(tmp))
         train = run_training(jobs, args.device, assets, steps, warmup, args.mem_cap_gb, Path(tmp), log)
-        rows = {} if args.memory_options else run_inference(labels, args.device, assets, repeats, log)
+        profile = [lb for lb in args.profile.split(",") if lb]
+        rows = (
+            {} if args.memory_options else run_inference(labels, args.device, assets, repeats, log, profile)
+        )
     train_json = {" ".join([k[0], k[1], *k[2]]): v for k, v in train.items()}
     if args.memory_options:
         peak = (
@@ -831,14 +917,15 @@ def main(argv=None):
     print(
         "per action = chunk / n_action_steps ("
         + ", ".join(
-            f"{lb} {rows[lb]['n_action_steps']} of {rows[lb]['chunk_size']}"
-            for lb in ("SimVLA-S", "SmolVLA", "X-VLA")
+            dict.fromkeys(
+                f"{lb.split()[0]} {rows[lb]['n_action_steps']} of {rows[lb]['chunk_size']}" for lb in labels
+            )
         )
         + "); ×SmolVLA compares rows of the same precision."
     )
     print(
         "bf16: "
-        + "; ".join(f"{lb}: {rows[lb]['bf16_mode']}" for lb in ("SimVLA-S", "SmolVLA", "X-VLA"))
+        + "; ".join(dict.fromkeys(f"{lb.split()[0]}: {rows[lb]['bf16_mode']}" for lb in labels))
         + ". Training bf16 = torch.autocast (as lerobot-train with --policy.dtype=bfloat16); "
         "X-VLA also casts its weights."
     )
@@ -853,6 +940,9 @@ def main(argv=None):
         "(90 % of free memory at its start, at most --mem-cap-gb) "
         "and stopped itself."
     )
+    for label in (lb for lb in labels if "profile" in rows[lb]):
+        for precision, ops in rows[label]["profile"].items():
+            print(f"\ntop ops of one chunk, {label} {precision} (torch.profiler, self CPU time):\n{ops}")
     if not_trained:
         print("training not run (—): " + "; ".join(f"{lb}: {why}" for lb, why in not_trained.items()))
     if args.json:

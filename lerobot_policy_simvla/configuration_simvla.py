@@ -116,8 +116,8 @@ class SimVLAConfig(PreTrainedConfig):
     dtype: str = "bfloat16"  # T7: bf16 mixed precision in training (lerobot-train reads policy.dtype)
 
     # --- speed / memory (same math) ------------------------------------------------------------------
-    inference_autocast_bf16: bool = False  # bf16 autocast in predict_action_chunk (within bf16 tolerance)
-    compile_model: bool = False  # torch.compile the head's velocity (lerobot-rollout --use_torch_compile)
+    inference_autocast_bf16: bool = False  # bf16 inference: weights cast once, at the first chunk
+    compile_model: bool = False  # torch.compile VLM encode, head velocity (rollout --use_torch_compile)
     compile_head: bool | None = None  # the old name of compile_model: configs saved with it still load
     cuda_graph: bool = False  # CUDA only: each Euler step replays the head's velocity from a CUDA graph
     gradient_checkpointing: bool = False  # recompute VLM and head activations in backward: less memory
@@ -318,18 +318,20 @@ class SimVLAConfig(PreTrainedConfig):
 
 
 # --- field rules (used by SimVLAConfig._validate) ---------------------------------------------------
-def _int(lo: int, hi: float = math.inf):
-    return lambda v: isinstance(v, int) and not isinstance(v, bool) and lo <= v <= hi
+def _int(lo: int):
+    return lambda v: isinstance(v, int) and not isinstance(v, bool) and lo <= v
 
 
-def _real(lo: float, hi: float = math.inf, lo_open: bool = False, hi_open: bool = False):
+def _real(lo: float, hi: float = math.inf, lo_open: bool = False):
+    """A finite real number ≥ lo (> lo if lo_open) and < hi: every bounded field is [lo, hi) or (lo, hi)."""
+
     def accepts(v):
         return (
             isinstance(v, int | float)
             and not isinstance(v, bool)
             and math.isfinite(v)
             and (lo < v if lo_open else lo <= v)
-            and (v < hi if hi_open else v <= hi)
+            and v < hi
         )
 
     return accepts
@@ -381,19 +383,19 @@ FIELD_RULES = {
     "head_depth": (_int(1), "an int ≥ 1, or None for the preset's"),
     "head_num_heads": (_int(1), "an int ≥ 1, or None for the preset's"),
     "head_mlp_ratio": (_real(0.0, lo_open=True), "a float > 0"),
-    "head_dropout": (_real(0.0, 1.0, hi_open=True), "a float in [0, 1)"),
+    "head_dropout": (_real(0.0, 1.0), "a float in [0, 1)"),
     "head_time_dim": (lambda v: _int(2)(v) and v % 2 == 0, "an even int ≥ 2 (cos and sin halves)"),
     "head_max_len": (_int(2), "an int > chunk_size"),
     "conditioning": (_one_of(*CONDITIONING_MODES), f"one of {CONDITIONING_MODES}"),
     "num_inference_steps": (_int(1), "an int ≥ 1"),
     "time_beta_alpha": (_real(0.0, lo_open=True), "a float > 0 (flow time t ~ Beta(alpha, 1))"),
-    "time_min": (_real(0.0, 1.0, hi_open=True), "a float in [0, 1)"),
+    "time_min": (_real(0.0, 1.0), "a float in [0, 1)"),
     "noise_seed": (_optional(_int(0)), "None or an int ≥ 0"),
     "action_target_offset": (_int(0), "an int ≥ 0 (targets a[t + offset …]; negative would be the past)"),
     "optimizer_lr": (_real(0.0, lo_open=True), "a float > 0"),
     "vlm_lr_multiplier": (_real(0.0), "a float ≥ 0"),
     "optimizer_betas": (
-        lambda v: len(v) == 2 and all(_real(0.0, 1.0, hi_open=True)(b) for b in v),
+        lambda v: len(v) == 2 and all(_real(0.0, 1.0)(b) for b in v),
         "two floats in [0, 1)",
     ),
     "optimizer_eps": (_real(0.0, lo_open=True), "a float > 0"),

@@ -79,15 +79,34 @@ class SimVLA(nn.Module):
         if config.gradient_checkpointing:
             vlm.enable_gradient_checkpointing()
             self.head.gradient_checkpointing = True
-        # What each Euler step calls: the head's velocity, optionally compiled or replayed from a CUDA graph.
-        self.inference_velocity = self.head.velocity
-        if config.compile_model:
-            self.inference_velocity = torch.compile(self.head.velocity)
-        if config.cuda_graph:
-            self.inference_velocity = CUDAGraphed(self.head.velocity, self.head)
+        self.inference_encode, self.inference_velocity = self._inference_fns(frozen_weights=False)
+
+    def _inference_fns(self, frozen_weights: bool):
+        """What a predicted chunk calls: the VLM's encode once, the head's velocity at each Euler step. With
+        compile_model both are compiled (inductor, static shapes); with cuda_graph the velocity is replayed
+        from a CUDA graph. Frozen (inference-only) weights become constants of the compiled code (inductor's
+        `freezing`: folded, pre-packed where its kernels can); weights that may still train stay graph inputs,
+        so that an update reaches the next chunk."""
+        encode, velocity = self._vlm_tokens, self.head.velocity
+        if self.config.compile_model:
+            options = {"freezing": frozen_weights}
+            encode = torch.compile(encode, dynamic=False, options=options)
+            velocity = torch.compile(velocity, dynamic=False, options=options)
+        if self.config.cuda_graph:
+            velocity = CUDAGraphed(velocity, self.head)
+        return encode, velocity
+
+    def _vlm_tokens(self, images, image_mask, input_ids, text_mask):
+        return self.vlm.encode(images, image_mask, input_ids, text_mask)  # looked up per call: swappable
+
+    def cast_for_inference(self) -> None:
+        """bf16 weights, cast once: autocast would otherwise re-cast every fp32 weight in every chunk.
+        The weights are inference-only from here on (the fp32 masters are gone)."""
+        self.to(torch.bfloat16).requires_grad_(False)
+        self.inference_encode, self.inference_velocity = self._inference_fns(frozen_weights=True)
 
     def encode(self, inputs: ModelInputs) -> ObservationContext:
-        """Once per chunk. The VLM keeps activations for backward only if some VLM weight trains."""
+        """Training. The VLM keeps activations for backward only if some VLM weight trains."""
         vlm_trains = torch.is_grad_enabled() and any(p.requires_grad for p in self.vlm.parameters())
         with torch.set_grad_enabled(vlm_trains):
             z, z_mask = self.vlm.encode(inputs.images, inputs.image_mask, inputs.input_ids, inputs.text_mask)
@@ -112,7 +131,10 @@ class SimVLA(nn.Module):
         """Encode once, then integrate from noise (B, H, d_a) at t = 1 to normalised actions at t = 0.
         `rtc`: LeRobot's Real-Time Chunking arguments of euler_integrate (guidance toward the previous
         chunk's leftover); the flow convention (x_t = t·ε + (1 − t)·x, v = ε − x) is the one it assumes."""
-        ctx = self.encode(inputs)
+        z, z_mask = self.inference_encode(
+            inputs.images, inputs.image_mask, inputs.input_ids, inputs.text_mask
+        )
+        ctx = self.head.encode_context(z, z_mask, inputs.state)
         return euler_integrate(
             lambda x, t: self.inference_velocity(ctx, x, t), noise, self.config.num_inference_steps, **rtc
         )
@@ -171,6 +193,13 @@ class SimVLAPolicy(PreTrainedPolicy):
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         """Flow-matching loss; in training, with the freeze schedule and the per-step RNG applied."""
+        if self.config.inference_autocast_bf16:
+            raise ValueError(
+                "inference_autocast_bf16=True is an inference switch: the first predicted chunk casts the "
+                "weights to bf16 for good, and the loss needs the fp32 weights. Train with "
+                "--policy.inference_autocast_bf16=false (bf16 training is --policy.dtype=bfloat16), and "
+                "set it to true when you evaluate or deploy the checkpoint"
+            )
         inputs = self.prepare_inputs(batch)
         actions, is_pad = self.prepare_inputs.actions(batch, inputs.state.shape[0])
         if not self.training:
@@ -183,7 +212,6 @@ class SimVLAPolicy(PreTrainedPolicy):
             self.training_forward_passes += 1
         return loss, ({"loss": loss.item()} if reduction == "mean" else {})
 
-    @torch.no_grad()
     def predict_action_chunk(
         self,
         batch: dict[str, Tensor],
@@ -212,7 +240,12 @@ class SimVLAPolicy(PreTrainedPolicy):
                 f"noise is {got}, expected a float tensor of shape {shape} = (batch, chunk_size, "
                 "action_dim): one standard-normal sample per action of the chunk"
             )
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.config.inference_autocast_bf16):
+        if self.config.inference_autocast_bf16 and not self._weights_in_bf16():
+            self.model.cast_for_inference()
+        # no_grad inside the body, not as a decorator: mutmut (docs/mutation_testing.md) skips decorated code.
+        # Autocast casts the fp32 inputs of the matmuls (noise, state, time embedding) to bf16.
+        bf16 = self.config.inference_autocast_bf16
+        with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
             actions = self.model.sample_actions(
                 inputs,
                 noise.float().to(device),
@@ -224,7 +257,6 @@ class SimVLAPolicy(PreTrainedPolicy):
             )
         return actions.float()
 
-    @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
         """Receding horizon: predict a chunk, execute its first n_action_steps, then re-plan."""
         if self.config.rtc_enabled:
@@ -305,11 +337,19 @@ class SimVLAPolicy(PreTrainedPolicy):
             encoder_decoder = name.startswith(("head.action_encoder.", "head.action_decoder."))
             p.requires_grad_(name in self._trains_outside_freeze and (encoder_decoder or not in_window))
 
+    def _weights_in_bf16(self) -> bool:
+        return self.model.head.pos_emb.dtype == torch.bfloat16  # a plain parameter (PEFT wraps none)
+
     def _get_default_peft_targets(self) -> dict:
         return {"target_modules": PEFT_TARGET_MODULES, "modules_to_save": list(PEFT_FULLY_TRAINED)}
 
     # --- save / load -----------------------------------------------------------------------------------
     def _save_pretrained(self, save_directory: Path, state_dict=None) -> None:
+        if self._weights_in_bf16():
+            raise ValueError(
+                "this policy's weights were cast to bf16 for inference (inference_autocast_bf16=True), so "
+                "saving it would write rounded weights: save from a policy loaded without that switch"
+            )
         super()._save_pretrained(save_directory, state_dict=state_dict)
         save_vlm_files(save_directory, self.vlm_config, self.prepare_inputs.tokenizer)
 

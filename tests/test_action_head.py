@@ -121,3 +121,9 @@ def test_the_sequence_may_fill_max_len_exactly():
         head.encode_context(torch.randn(1, 6, 24), None, torch.randn(1, 8))
         with pytest.raises(ValueError, match="exceeds max_len 16"):
             head.encode_context(torch.randn(1, 7, 24), None, torch.randn(1, 8))
+
+
+def test_position_embedding_starts_at_the_authors_scale():
+    """pos_emb ~ N(0, 0.02) (the authors' init; xavier for the Linear layers)."""
+    std = tiny_head().pos_emb.std().item()  # 512 × 32 samples: the estimate is within ±2 %
+    assert 0.019 < std < 0.021, std

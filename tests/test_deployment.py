@@ -42,15 +42,29 @@ def rtc_distances(policy: SimVLAPolicy, delay: int) -> tuple[float, float]:
     return near, far
 
 
-@pytest.mark.parametrize("compile_model", [False, True])
-def test_rtc_guidance_pulls_the_delayed_actions_onto_the_leftover(tiny_smolvlm, compile_model):
-    policy = tiny_policy(tiny_smolvlm, compile_model=compile_model)
+@pytest.mark.parametrize(
+    "fast", [{}, {"compile_model": True}, {"compile_model": True, "inference_autocast_bf16": True}]
+)
+def test_rtc_guidance_pulls_the_delayed_actions_onto_the_leftover(tiny_smolvlm, fast):
+    policy = tiny_policy(tiny_smolvlm, **fast)
     assert policy.supports_rtc()
     near, far = rtc_distances(policy, delay=2)
-    print(
-        f"RTC distance to the leftover (compile_model={compile_model}): guided {near:.4f}, unguided {far:.4f}"
-    )
+    print(f"RTC distance to the leftover ({fast}): guided {near:.4f}, unguided {far:.4f}")
     assert near * 10 < far, (near, far)
+
+
+def test_an_explicit_execution_horizon_overrides_the_rtc_configs(tiny_smolvlm):
+    """predict_action_chunk passes the caller's execution_horizon on; LeRobot's falls back to rtc_config's."""
+    policy = enable_rtc(tiny_policy(tiny_smolvlm), execution_horizon=8)
+    batch, noise, leftover = make_batch(batch_size=1), torch.randn(1, 10, 7), torch.zeros(8, 7)
+
+    def chunk(horizon):
+        return policy.predict_action_chunk(
+            batch, noise=noise, inference_delay=2, prev_chunk_left_over=leftover, execution_horizon=horizon
+        )
+
+    assert torch.equal(chunk(8), chunk(None))  # None: the config's 8
+    assert not torch.allclose(chunk(8), chunk(3))  # 3: guidance fades out over fewer actions
 
 
 def test_rtc_off_or_without_a_leftover_gives_the_plain_actions(tiny_smolvlm):

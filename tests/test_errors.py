@@ -77,6 +77,11 @@ BATCH_CASES = {
         ValueError,
         r"values in \[.*\], expected \[0, 1\]: divide 0-255 pixels by 255",
     ),
+    "pixels above 1 by more than resampling rounds": (
+        lambda b: b | {"observation.images.image": b["observation.images.image"] + 0.01},
+        ValueError,
+        r"expected \[0, 1\]",
+    ),
     "normalised pixels": (
         lambda b: b | {"observation.images.image": b["observation.images.image"] - 0.5},
         ValueError,
@@ -140,6 +145,8 @@ def test_caller_noise_of_the_wrong_shape(policy):
         policy.predict_action_chunk(obs, noise=torch.randn(2, 10, 6))
     with pytest.raises(ValueError, match="noise is .*torch.int64"):
         policy.predict_action_chunk(obs, noise=torch.zeros(2, 10, 7, dtype=torch.long))
+    with pytest.raises(ValueError, match="noise is list, expected a float tensor"):
+        policy.predict_action_chunk(obs, noise=[0.0] * 7)
 
 
 def test_batch_size_changing_mid_chunk_is_refused(policy):
@@ -358,11 +365,32 @@ def test_identity_normalization_needs_no_stats_on_purpose(tiny_smolvlm):
         ({"head_max_len": 10}, r"head_max_len=10 is invalid"),
         ({"camera_keys": []}, r"camera_keys=\[\] is invalid"),
         ({"dtype": "float8"}, r"dtype='float8' is invalid"),
+        ({"image_mean": 0.5}, r"image_mean=0.5 is invalid"),  # a rule that raises (len of a float) refuses
     ],
 )
 def test_bad_config(tiny_smolvlm, overrides, message):
     with pytest.raises(ValueError, match=message):
         make_config(tiny_smolvlm, **overrides)
+
+
+def test_limits_that_are_inclusive(tiny_smolvlm):
+    """The edge values of the cross-field rules are valid: every action of the chunk may be executed."""
+    assert make_config(tiny_smolvlm, n_action_steps=10).n_action_steps == 10  # = chunk_size
+
+
+def test_empty_camera_placeholders_take_the_first_cameras_shape(tiny_smolvlm):
+    from lerobot.configs import FeatureType, PolicyFeature
+
+    config = make_config(tiny_smolvlm, empty_cameras=1)
+    config.input_features["observation.images.image2"] = PolicyFeature(FeatureType.VISUAL, (3, 48, 64))
+    config.validate_features()
+    placeholder = config.input_features["observation.images.empty_camera_0"]
+    first = config.input_features["observation.images.image"]
+    assert placeholder == PolicyFeature(type=FeatureType.VISUAL, shape=first.shape) and first.shape != (
+        3,
+        48,
+        64,
+    )
 
 
 def test_image_size_the_backbone_cannot_take(tiny_smolvlm):

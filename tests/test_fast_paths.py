@@ -31,16 +31,70 @@ def plain_and_fast_actions(vlm, **flags):
     return plain.predict_action_chunk(batch, noise=noise), fast.predict_action_chunk(batch, noise=noise)
 
 
-def test_bf16_autocast_matches_fp32_within_bf16_tolerance(tiny_smolvlm):
+def test_bf16_inference_matches_fp32_within_bf16_tolerance(tiny_smolvlm):
     a, b = plain_and_fast_actions(tiny_smolvlm, inference_autocast_bf16=True)
     assert b.dtype == torch.float32
     assert not torch.equal(a, b)  # it really ran in bf16
     assert torch.allclose(a, b, atol=0.1, rtol=0.05), (a - b).abs().max()
 
 
-def test_compiled_head_matches_plain(tiny_smolvlm):
+def test_bf16_weights_are_cast_once_and_stay_near_the_autocast_path(tiny_smolvlm):
+    """The switch casts the weights at the first chunk instead of autocasting fp32 weights every chunk."""
+    torch.manual_seed(0)
+    plain = SimVLAPolicy(make_config(tiny_smolvlm)).eval()
+    fast = SimVLAPolicy(make_config(tiny_smolvlm, inference_autocast_bf16=True)).eval()
+    fast.load_state_dict(plain.state_dict())
+    batch, noise = make_batch(), torch.randn(2, 10, 7)
+    fp32 = plain.predict_action_chunk(batch, noise=noise)
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # the old path: fp32 weights under autocast
+        autocast = plain.predict_action_chunk(batch, noise=noise)
+    assert {p.dtype for p in plain.parameters()} == {torch.float32}  # off: nothing is cast
+    assert torch.equal(plain.predict_action_chunk(batch, noise=noise), fp32)  # off: exactly the fp32 path
+    cast = fast.predict_action_chunk(batch, noise=noise)
+    assert {p.dtype for p in fast.parameters()} == {torch.bfloat16}
+    assert not any(p.requires_grad for p in fast.parameters())  # inference-only from here on
+    storage = [p.data_ptr() for p in fast.parameters()]
+    assert torch.equal(fast.predict_action_chunk(batch, noise=noise), cast)
+    assert [p.data_ptr() for p in fast.parameters()] == storage  # cast once, not per chunk
+    assert (cast - autocast).abs().max() <= 0.05, (cast - autocast).abs().max()
+
+
+def test_bf16_inference_refuses_training_and_saving(tiny_smolvlm, tmp_path):
+    policy = SimVLAPolicy(make_config(tiny_smolvlm, inference_autocast_bf16=True))
+    with pytest.raises(ValueError, match="inference_autocast_bf16=True is an inference switch"):
+        policy.forward(make_batch())
+    policy.eval().predict_action_chunk(make_batch())
+    with pytest.raises(ValueError, match="weights were cast to bf16 for inference"):
+        policy.save_pretrained(tmp_path / "ckpt")
+
+
+def test_compiled_model_matches_plain(tiny_smolvlm):
     a, b = plain_and_fast_actions(tiny_smolvlm, compile_model=True)
     assert torch.allclose(a, b, atol=1e-5)
+
+
+def test_compiled_model_sees_weights_updated_in_place(tiny_smolvlm):
+    """fp32 weights may still train (lerobot-train evaluates between steps), so they stay inputs of the
+    compiled code: an in-place update reaches the next chunk. Only inference-only bf16 weights are frozen."""
+    torch.manual_seed(0)
+    plain = SimVLAPolicy(make_config(tiny_smolvlm)).eval()
+    compiled = SimVLAPolicy(make_config(tiny_smolvlm, compile_model=True)).eval()
+    compiled.load_state_dict(plain.state_dict())
+    batch, noise = make_batch(), torch.randn(2, 10, 7)
+    compiled.predict_action_chunk(batch, noise=noise)
+    with torch.no_grad():  # what an optimizer step does
+        for p, q in zip(plain.parameters(), compiled.parameters(), strict=True):
+            p.add_(0.01)
+            q.add_(0.01)
+    a, b = plain.predict_action_chunk(batch, noise=noise), compiled.predict_action_chunk(batch, noise=noise)
+    assert torch.allclose(a, b, atol=1e-5), (a - b).abs().max()
+
+
+def test_compiled_model_on_frozen_bf16_weights_matches_eager_bf16(tiny_smolvlm):
+    """bf16 + compile_model: inductor folds the inference-only weights in (freezing); same actions."""
+    eager = plain_and_fast_actions(tiny_smolvlm, inference_autocast_bf16=True)[1]
+    compiled = plain_and_fast_actions(tiny_smolvlm, inference_autocast_bf16=True, compile_model=True)[1]
+    assert (eager - compiled).abs().max() <= 0.02, (eager - compiled).abs().max()
 
 
 def masked_reference(head: ActionHead, z, z_mask, state, x_t, t):
@@ -173,7 +227,8 @@ def test_cuda_graph_replays_the_plain_path(tiny_smolvlm, variant):
     )
 
 
-def test_cuda_graph_refuses_cpu_and_compile(tiny_smolvlm):
+def test_graph_replay_is_refused_on_a_cpu_and_with_compile(tiny_smolvlm):
+    """Runs on a CPU, so its name avoids "cuda_graph", which the mutation run deselects (pyproject.toml)."""
     policy = SimVLAPolicy(make_config(tiny_smolvlm, cuda_graph=True)).eval()
     with pytest.raises(ValueError, match="cuda_graph=True needs the policy on a CUDA device"):
         policy.predict_action_chunk(make_batch())

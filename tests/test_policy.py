@@ -408,3 +408,59 @@ def test_the_heads_context_mask_hides_the_text_padding(policy):
     assert ctx.mask is not None and ctx.mask[:, :h].all()  # the action tokens
     assert torch.equal(ctx.mask[:, -text.shape[1] :], text)  # real text tokens only
     assert not text.all()  # the instructions are shorter than tokenizer_max_length: pads exist
+
+
+def test_a_merged_datasets_action_layout_is_recorded_from_its_features(tiny_smolvlm, tmp_path):
+    """lerobot-train passes dataset_meta: a merged dataset's layout (its feature names, or the legacy file
+    under its root) goes into the config, which split_action then uses; a layout already set wins."""
+    import json
+    from types import SimpleNamespace
+
+    from lerobot_policy_simvla.action_layout import LEGACY_LAYOUT_FILE, entry_names
+
+    layout = [["action.left_arm", 3], ["action.gripper", 4]]
+    merged = SimpleNamespace(features={"action": {"names": entry_names(layout)}}, root=tmp_path / "merged")
+    policy = SimVLAPolicy(make_config(tiny_smolvlm), dataset_meta=merged)
+    assert policy.config.action_layout == layout
+    assert set(policy.split_action(torch.zeros(2, 7))) == {"action.left_arm", "action.gripper"}
+    given = SimVLAPolicy(make_config(tiny_smolvlm, action_layout=[["action", 7]]), dataset_meta=merged)
+    assert given.config.action_layout == [["action", 7]]
+    plain = SimpleNamespace(features={"action": {"names": [f"j{i}" for i in range(7)]}}, root=tmp_path / "p")
+    assert SimVLAPolicy(make_config(tiny_smolvlm), dataset_meta=plain).config.action_layout is None
+    legacy_root = tmp_path / "legacy"
+    (legacy_root / LEGACY_LAYOUT_FILE).parent.mkdir(parents=True)
+    (legacy_root / LEGACY_LAYOUT_FILE).write_text(json.dumps({"action": layout}))
+    legacy = SimpleNamespace(features=plain.features, root=legacy_root)
+    assert SimVLAPolicy(make_config(tiny_smolvlm), dataset_meta=legacy).config.action_layout == layout
+
+
+def test_the_head_is_built_from_every_head_field_of_the_config(tiny_smolvlm):
+    """head_from_config passes each field on (none may fall back to a default of ActionHead's own)."""
+    from lerobot_policy_simvla.modeling_simvla import head_from_config
+
+    config = make_config(
+        tiny_smolvlm, head_mlp_ratio=2.0, head_time_dim=16, head_dropout=0.2, head_max_len=300, chunk_size=6
+    )
+    head = head_from_config(config, context_dim=24)
+    block = head.blocks[0]
+    assert block.mlp.fc1.out_features == 2 * config.head_hidden_size
+    assert head.time_dim == 16 and head.action_encoder.in_features == 7 + 8 + 16
+    assert block.mlp.drop.p == 0.2 and block.attn.dropout == 0.2
+    assert head.pos_emb.shape[1] == 300 and head.chunk_size == 6 and head.context_proj.in_features == 24
+
+
+def test_the_forward_pass_count_is_an_exact_integer(policy):
+    """It seeds each step and drives the freeze window; a float count would stop counting at 2^24 steps."""
+    assert policy.training_forward_passes.dtype == torch.int64
+
+
+def test_text_padding_does_not_change_the_predicted_actions(tiny_smolvlm):
+    """More pad tokens after the instruction leave the actions as they were: the VLM's text mask reaches the
+    head's keys on the inference path too (the pads come last, so no real token changes position)."""
+    torch.manual_seed(0)
+    short = SimVLAPolicy(make_config(tiny_smolvlm, tokenizer_max_length=24)).eval()
+    long = SimVLAPolicy(make_config(tiny_smolvlm, tokenizer_max_length=40)).eval()
+    long.load_state_dict(short.state_dict())
+    batch, noise = make_batch(), torch.randn(2, 10, 7)
+    a, b = short.predict_action_chunk(batch, noise=noise), long.predict_action_chunk(batch, noise=noise)
+    assert torch.allclose(a, b, atol=1e-5), (a - b).abs().max()

@@ -23,7 +23,7 @@ import torch
 REPO = Path(__file__).resolve().parent.parent
 PLUGINS = REPO / "tests" / "plugins"
 BIN = Path(sys.executable).parent
-# (row, checkpoint, extra lerobot-rollout flags): the defaults, and SimVLA with its bf16 inference switch
+# row → (checkpoint, extra lerobot-rollout flags): the defaults, and SimVLA with its bf16 inference switch
 RUNS = {
     "SimVLA-L": ("simvla", ()),
     "SimVLA-L bf16": ("simvla", ("--policy.inference_autocast_bf16=true",)),
@@ -31,26 +31,18 @@ RUNS = {
 }
 MODES = {
     "sync": ("--inference.type=sync",),
-    # re-plan when half of SimVLA's 10-action chunk is left; SmolVLA's 50 keep LeRobot's default threshold
+    # the horizon is SimVLA's whole 10-action chunk; LeRobot's default queue_threshold (30) stays, so SimVLA
+    # re-plans as soon as a chunk is in and SmolVLA when 30 of its 50 actions are left
     "rtc": ("--inference.type=rtc", "--inference.rtc.execution_horizon=10"),
 }
 
 
 def fake_robot_features():
-    """Policy features that lerobot-rollout derives from the fake robot: cameras, `.pos` joints, actions."""
+    """Policy features that lerobot-rollout derives from the fake robot."""
     sys.path.insert(0, str(PLUGINS))
-    from lerobot.utils.feature_utils import dataset_to_policy_features, hw_to_dataset_features
-    from lerobot_robot_simvla_fake import SimVLAFakeRobot, SimVLAFakeRobotConfig
+    from lerobot_robot_simvla_fake import SimVLAFakeRobot, SimVLAFakeRobotConfig, policy_features
 
-    robot = SimVLAFakeRobot(SimVLAFakeRobotConfig())
-    observation = {
-        k: v for k, v in robot.observation_features.items() if isinstance(v, tuple) or k.endswith(".pos")
-    }
-    features = dataset_to_policy_features(
-        hw_to_dataset_features(observation, "observation")
-        | hw_to_dataset_features(robot.action_features, "action")
-    )
-    return {k: v for k, v in features.items() if k != "action"}, {"action": features["action"]}
+    return policy_features(SimVLAFakeRobot(SimVLAFakeRobotConfig()))
 
 
 def save_checkpoints(assets: dict[str, Path], root: Path) -> dict[str, Path]:

@@ -105,11 +105,13 @@ class SimVLA(nn.Module):
         self.to(torch.bfloat16).requires_grad_(False)
         self.inference_encode, self.inference_velocity = self._inference_fns(frozen_weights=True)
 
-    def encode(self, inputs: ModelInputs) -> ObservationContext:
-        """Training. The VLM keeps activations for backward only if some VLM weight trains."""
+    def encode(self, inputs: ModelInputs, vlm_tokens=None) -> ObservationContext:
+        """Once per chunk: Z_t from the VLM (`vlm_tokens`: the inference path's, maybe compiled), then the
+        head's per-chunk context. The VLM keeps activations for backward only if some VLM weight trains."""
+        vlm_tokens = vlm_tokens or self._vlm_tokens
         vlm_trains = torch.is_grad_enabled() and any(p.requires_grad for p in self.vlm.parameters())
         with torch.set_grad_enabled(vlm_trains):
-            z, z_mask = self.vlm.encode(inputs.images, inputs.image_mask, inputs.input_ids, inputs.text_mask)
+            z, z_mask = vlm_tokens(inputs.images, inputs.image_mask, inputs.input_ids, inputs.text_mask)
         return self.head.encode_context(z, z_mask, inputs.state)  # z (B, N, D_vlm) → head context
 
     def loss(
@@ -131,10 +133,7 @@ class SimVLA(nn.Module):
         """Encode once, then integrate from noise (B, H, d_a) at t = 1 to normalised actions at t = 0.
         `rtc`: LeRobot's Real-Time Chunking arguments of euler_integrate (guidance toward the previous
         chunk's leftover); the flow convention (x_t = t·ε + (1 − t)·x, v = ε − x) is the one it assumes."""
-        z, z_mask = self.inference_encode(
-            inputs.images, inputs.image_mask, inputs.input_ids, inputs.text_mask
-        )
-        ctx = self.head.encode_context(z, z_mask, inputs.state)
+        ctx = self.encode(inputs, self.inference_encode)
         return euler_integrate(
             lambda x, t: self.inference_velocity(ctx, x, t), noise, self.config.num_inference_steps, **rtc
         )
@@ -240,11 +239,11 @@ class SimVLAPolicy(PreTrainedPolicy):
                 f"noise is {got}, expected a float tensor of shape {shape} = (batch, chunk_size, "
                 "action_dim): one standard-normal sample per action of the chunk"
             )
-        if self.config.inference_autocast_bf16 and not self._weights_in_bf16():
+        bf16 = self.config.inference_autocast_bf16
+        if bf16 and not self._weights_in_bf16():
             self.model.cast_for_inference()
         # no_grad inside the body, not as a decorator: mutmut (docs/mutation_testing.md) skips decorated code.
         # Autocast casts the fp32 inputs of the matmuls (noise, state, time embedding) to bf16.
-        bf16 = self.config.inference_autocast_bf16
         with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
             actions = self.model.sample_actions(
                 inputs,

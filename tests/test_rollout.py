@@ -14,7 +14,6 @@ from pathlib import Path
 import pytest
 import torch
 from conftest import BIN, make_config
-from lerobot.utils.feature_utils import dataset_to_policy_features, hw_to_dataset_features
 
 from lerobot_policy_simvla import SimVLAPolicy, make_simvla_pre_post_processors
 
@@ -35,24 +34,14 @@ def fake_robot(tmp_path: Path):
 
 @pytest.fixture(scope="module")
 def robot_checkpoint(tiny_smolvlm, tmp_path_factory):
-    """A SimVLA whose input/output features are what lerobot-rollout derives from simvla_fake: its
-    cameras as observation.images.<name> (3, H, W), its `.pos` joints as observation.state, and its
-    action_features as action (rollout/context.py: hw_to_dataset_features + build_dataset_frame)."""
+    """A SimVLA whose input/output features are what lerobot-rollout derives from simvla_fake."""
     tmp = tmp_path_factory.mktemp("rollout_ckpt")
-    robot = fake_robot(tmp)
-    observation = {
-        k: v for k, v in robot.observation_features.items() if isinstance(v, tuple) or k.endswith(".pos")
-    }
-    features = dataset_to_policy_features(
-        hw_to_dataset_features(observation, "observation")
-        | hw_to_dataset_features(robot.action_features, "action")
-    )
+    robot = fake_robot(tmp)  # puts tests/plugins on sys.path
+    from lerobot_robot_simvla_fake import policy_features
+
+    inputs, outputs = policy_features(robot)
     action_dim = len(robot.action_features)
-    config = make_config(
-        tiny_smolvlm,
-        input_features={k: v for k, v in features.items() if k != "action"},
-        output_features={"action": features["action"]},
-    )
+    config = make_config(tiny_smolvlm, input_features=inputs, output_features=outputs)
     assert config.input_features["observation.images.front"].shape == (3, 48, 64)
     assert config.input_features["observation.state"].shape == (8,) and action_dim == 8
     stats = {

@@ -9,11 +9,11 @@ every SimVLAPolicy.predict_action_chunk call is logged there too (see probe.py).
 import os
 
 from .config_simvla_fake import SimVLAFakeRobotConfig
-from .simvla_fake import SimVLAFakeRobot
+from .simvla_fake import SimVLAFakeRobot, policy_features
 
 if os.environ.get("SIMVLA_FAKE_CHUNK_LOG"):
     from .probe import install_chunk_probe
 
     install_chunk_probe(os.environ["SIMVLA_FAKE_CHUNK_LOG"])
 
-__all__ = ["SimVLAFakeRobot", "SimVLAFakeRobotConfig"]
+__all__ = ["SimVLAFakeRobot", "SimVLAFakeRobotConfig", "policy_features"]

@@ -89,3 +89,19 @@ class SimVLAFakeRobot(Robot):
             self._log.close()
             self._log = None
         self._connected = False
+
+
+def policy_features(robot: SimVLAFakeRobot) -> tuple[dict, dict]:
+    """(input, output) policy features as lerobot-rollout derives them from the robot (rollout/context.py:
+    hw_to_dataset_features + build_dataset_frame): cameras as observation.images.<name> (3, H, W), the `.pos`
+    joints as observation.state, the action features as action."""
+    from lerobot.utils.feature_utils import dataset_to_policy_features, hw_to_dataset_features
+
+    observation = {
+        k: v for k, v in robot.observation_features.items() if isinstance(v, tuple) or k.endswith(".pos")
+    }
+    features = dataset_to_policy_features(
+        hw_to_dataset_features(observation, "observation")
+        | hw_to_dataset_features(robot.action_features, "action")
+    )
+    return {k: v for k, v in features.items() if k != "action"}, {"action": features["action"]}

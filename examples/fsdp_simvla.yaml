@@ -1,3 +1,4 @@
+# LeRobot 0.6.1 only (FSDP v1). LeRobot main refuses this launch: use --parallelism.dp_shard (docs/distributed.md).
 # accelerate config: FSDP (v1, the API lerobot-train 0.6.1's FSDP checkpoint code uses) for SimVLA.
 #   accelerate launch --config_file examples/fsdp_simvla.yaml --num_processes=8 $(which lerobot-train) \
 #       --policy.type=simvla ...

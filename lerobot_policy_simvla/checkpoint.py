@@ -9,15 +9,16 @@ import json
 import logging
 from pathlib import Path
 
+import lerobot
 import torch
+from draccus.utils import DecodingError
 from huggingface_hub import snapshot_download
 from huggingface_hub.errors import HFValidationError
 from safetensors import SafetensorError
 from safetensors.torch import load_file
 
-from .configuration_simvla import SimVLAConfig
+from .configuration_simvla import VLM_SUBDIR, SimVLAConfig
 
-VLM_SUBDIR = "vlm"  # VLM config + tokenizer inside every checkpoint: it rebuilds without the base VLM
 # Weight names of checkpoints saved before the model moved into `SimVLAPolicy.model` (old prefix → new).
 LEGACY_PREFIXES = [
     ("vlm.", "model.vlm."),
@@ -56,7 +57,15 @@ def load_config(path: Path) -> SimVLAConfig:
         raise ValueError(
             f"{path} holds a policy of type {kind!r}, not 'simvla'; load it with that policy's class"
         )
-    return SimVLAConfig.from_pretrained(path)
+    try:
+        return SimVLAConfig.from_pretrained(path)
+    except DecodingError as e:
+        raise ValueError(
+            f"{config_file} does not parse under this LeRobot ({lerobot.__version__}): "
+            f"{' '.join(str(e).split())}. A config saved "
+            "under a newer LeRobot can carry fields an older one lacks (LeRobot main's `rtc_config.mode`): "
+            "load it with that LeRobot, or delete the field named above from the file"
+        ) from e
 
 
 def upgrade_weight_names(state_dict: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -104,13 +113,6 @@ def check_weight_names(missing, unexpected, source: str, strict: bool = True) ->
         logger.warning(msg)
 
 
-def save_vlm_files(directory: Path, vlm_config, tokenizer) -> None:
-    """The VLM's config and tokenizer: the architecture to rebuild (the weights are in model.safetensors)."""
-    vlm_dir = Path(directory) / VLM_SUBDIR
-    vlm_config.save_pretrained(vlm_dir)
-    tokenizer.save_pretrained(vlm_dir, legacy_format=False)
-
-
 def vlm_dir_of(path: Path) -> Path:
     vlm_dir = path / VLM_SUBDIR
     if not vlm_dir.is_dir():
@@ -126,13 +128,17 @@ def vlm_dir_of(path: Path) -> Path:
     return vlm_dir
 
 
-def model_card_text(config: SimVLAConfig, vlm_type: str, head_params: int, dataset_repo_id) -> str:
-    """What a SimVLA user needs beyond LeRobot's card: backbone, head, chunking, how to evaluate."""
+def add_simvla_card_section(card, config: SimVLAConfig, dataset_repo_id):
+    """LeRobot's card plus what a SimVLA user needs: the VLM as `base_model` (a hub id; a local folder is no
+    base model) and a section on backbone, head, chunking and how to evaluate. From the config alone, as
+    LeRobot main renders its cards (so the same text on both LeRobots)."""
+    if not Path(config.vlm_model_name).exists():
+        card.data.base_model = config.vlm_model_name
     c, repo = config, config.repo_id or "<this repo>"
     head = f"{c.conditioning}, hidden {c.head_hidden_size}, depth {c.head_depth}, heads {c.head_num_heads}"
     steps = f"{c.n_action_steps} actions executed per plan, {c.num_inference_steps} Euler steps"
     norm = {k: v.value for k, v in c.normalization_mapping.items()}
-    return f"""
+    card.text += f"""
 ## SimVLA
 
 [SimVLA](https://arxiv.org/abs/2602.18224) via [lerobot_policy_simvla](https://pypi.org/project/lerobot_policy_simvla/)
@@ -140,8 +146,8 @@ def model_card_text(config: SimVLAConfig, vlm_type: str, head_params: int, datas
 
 | | |
 |---|---|
-| VLM backbone | `{c.vlm_model_name}` ({vlm_type}), images {c.image_size} px, cameras {c.cameras} |
-| action head | {head} ({head_params / 1e6:.1f} M params) |
+| VLM backbone | `{c.vlm_model_name}`, images {c.image_size} px, cameras {c.cameras} |
+| action head | {head} |
 | chunking | H = {c.chunk_size}, {steps} |
 | normalization | {norm} (stats inside the processors) |
 | training data | `{dataset_repo_id}` |
@@ -150,3 +156,4 @@ Evaluate: `lerobot-eval --policy.path={repo} --env.type=libero --env.task=libero
 (LIBERO example; use the env this policy was trained for).
 Fine-tune: `lerobot-train --policy.path={repo} --dataset.repo_id=<dataset> --policy.push_to_hub=false`.
 """
+    return card

@@ -9,6 +9,7 @@ code; the value that reproduces theirs is given.
 import logging
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTrainedConfig
 from lerobot.optim import AdamWConfig, OptimizerConfig
@@ -19,6 +20,7 @@ CONDITIONING_MODES = ("concat", "cross_attention", "adaln")  # T6 "Condition inj
 HEAD_PRESETS = {"small": (768, 12, 12), "large": (1024, 24, 16)}  # (hidden, depth, heads), T6
 HEAD_FIELDS = ("head_hidden_size", "head_depth", "head_num_heads")  # what a preset fills in
 EMPTY_CAMERA_PREFIX = "observation.images.empty_camera_"  # SmolVLA's and pi0's placeholder names
+VLM_SUBDIR = "vlm"  # VLM config + tokenizer inside every checkpoint: it rebuilds without the base VLM
 logger = logging.getLogger(__name__)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -48,6 +50,9 @@ class SimVLAConfig(PreTrainedConfig):
     state_key: str = "observation.state"  # proprio s_t; multi-key robots: merge with simvla-merge-keys
     # [[key, dim], ...] of a merged action (simvla-merge-keys); read from the dataset when training on one.
     action_layout: list[tuple[str, int]] | None = None
+    # The dataset's names of the action's dims, filled in by LeRobot's make_policy: lerobot-rollout (main)
+    # maps the predicted vector onto the robot's action keys in this order.
+    action_feature_names: list[str] | None = None
     # Galaxea-style "中文@English" tasks: keep segment [task_segment] of task.split("@"); None = whole text.
     task_segment: int | None = None
     default_task: str | None = None  # instruction for envs that give none (e.g. PushT); None: an error
@@ -113,7 +118,7 @@ class SimVLAConfig(PreTrainedConfig):
     scheduler_decay_lr: float = 0.0  # cosine only: final lr
     vlm_freeze_steps: int = 0  # authors train only the action encoder/decoder for their first 1000 steps
     train_seed: int | None = 0  # training noise/dropout seeded per step, so --resume continues exactly
-    dtype: str = "bfloat16"  # T7: bf16 mixed precision in training (lerobot-train reads policy.dtype)
+    dtype: str = "bfloat16"  # T7: bf16 mixed precision in training (autocast in the policy's forward)
 
     # --- speed / memory (same math) ------------------------------------------------------------------
     inference_autocast_bf16: bool = False  # bf16 inference: weights cast once, at the first chunk
@@ -125,6 +130,18 @@ class SimVLAConfig(PreTrainedConfig):
 
     # --- deployment ----------------------------------------------------------------------------------
     rtc_config: RTCConfig | None = None  # Real-Time Chunking; set by lerobot-rollout --inference.type=rtc
+
+    # (VLM config, tokenizer) of the policy built from this config, set by SimVLAPolicy; not a field. Saved as
+    # vlm/ beside config.json by every save of the config (LeRobot main's DCP-only and PEFT checkpoints too).
+    vlm_files = None
+
+    def _save_pretrained(self, save_directory) -> None:
+        super()._save_pretrained(save_directory)
+        if self.vlm_files is not None:
+            vlm_config, tokenizer = self.vlm_files
+            vlm_dir = Path(save_directory) / VLM_SUBDIR
+            vlm_config.save_pretrained(vlm_dir)
+            tokenizer.save_pretrained(vlm_dir, legacy_format=False)
 
     def __post_init__(self):
         super().__post_init__()

@@ -23,13 +23,14 @@ from . import flow_matching as fm
 from .action_head import ActionHead, ObservationContext
 from .action_layout import read_layouts, split
 from .checkpoint import (
+    VLM_SUBDIR,
+    add_simvla_card_section,
     load_config,
     load_weights,
-    model_card_text,
     resolve_checkpoint_dir,
-    save_vlm_files,
     vlm_dir_of,
 )
+from .compat import add_to_model_card, save_base_policy
 from .configuration_simvla import SimVLAConfig
 from .cuda_graph import CUDAGraphed
 from .inputs import InputPreparer, ModelInputs
@@ -45,6 +46,9 @@ PEFT_TARGET_MODULES = (
     r"|model\.head\.blocks\.\d+\.(attn|cross_attn)\.(qkv|q|kv|proj)"
 )
 PEFT_FULLY_TRAINED = ["action_encoder", "action_decoder", "context_proj"]
+add_to_model_card(
+    add_simvla_card_section
+)  # LeRobot main's free card function: SimVLA's section and base model
 
 
 def head_from_config(config: SimVLAConfig, context_dim: int) -> ActionHead:
@@ -139,6 +143,23 @@ class SimVLA(nn.Module):
         )
 
 
+def checkpoint_vlm_dir(config: SimVLAConfig) -> Path | None:
+    """The vlm/ folder of the checkpoint a config was read from, when the policy is built without
+    from_pretrained (LeRobot main's DCP resume, `make_policy(defer_weight_load=True)`): the architecture
+    then comes from the checkpoint, and its weights from the DCP shards, not from `vlm_model_name`."""
+    vlm_dir = Path(config.pretrained_path) / VLM_SUBDIR if config.pretrained_path else None
+    return vlm_dir if vlm_dir is not None and vlm_dir.is_dir() else None
+
+
+def fsdp_wrap_units(model: SimVLA) -> list[str]:
+    """FSDP2 wrap units (class names) of this model: the backbone's transformer layers that it really
+    contains (accelerate refuses a name the model lacks) and the action head's blocks."""
+    present = {type(m).__name__ for m in model.modules()}
+    return sorted(
+        {*model.vlm.layer_classes} & present | {type(block).__name__ for block in model.head.blocks}
+    )
+
+
 class SimVLAPolicy(PreTrainedPolicy):
     config_class = SimVLAConfig
     name = "simvla"
@@ -153,16 +174,22 @@ class SimVLAPolicy(PreTrainedPolicy):
             layouts = read_layouts(dataset_meta.features, dataset_meta.root) or {}
             config.action_layout = [list(kd) for kd in layouts["action"]] if "action" in layouts else None
         config.validate_features()
+        vlm_dir = vlm_dir or checkpoint_vlm_dir(config)
         source = vlm_dir or config.vlm_model_name
         vlm, self.vlm_config = load_backbone(source, load_weights=config.load_vlm_weights and vlm_dir is None)
         vlm.check_image_size(config.image_size)
         self.prepare_inputs = InputPreparer(config, load_tokenizer(source))
         self.model = SimVLA(config, vlm)
+        # Every save of this config (the policy's, LeRobot main's DCP-only and PEFT checkpoints) writes vlm/.
+        config.vlm_files = (self.vlm_config, self.prepare_inputs.tokenizer)
+        # LeRobot main's FSDP2 reads the wrap units from the class; they depend on the backbone built here.
+        type(self)._fsdp_wrap_modules = fsdp_wrap_units(self.model)
         # Training forward passes so far: saved with the weights, it drives vlm_freeze_steps and makes the
         # training noise a function of (train_seed, count, rank): a resumed run continues the same trajectory.
         self.register_buffer("training_forward_passes", torch.zeros((), dtype=torch.long))
         self._trains_outside_freeze: set[str] | None = None  # recorded at the first training forward
         self._vlm_lr_applied = False  # get_optim_params was called: the optimizer has the VLM group
+        self._announced_precision = False
         self.init_rtc_processor()
         self.reset()
 
@@ -201,15 +228,16 @@ class SimVLAPolicy(PreTrainedPolicy):
             )
         inputs = self.prepare_inputs(batch)
         actions, is_pad = self.prepare_inputs.actions(batch, inputs.state.shape[0])
-        if not self.training:
-            loss = self.model.loss(inputs, actions, is_pad, reduction)
-        else:
-            self._warn_once_if_the_vlm_lr_group_is_missing()
-            self._apply_freeze_schedule()
-            with self._step_rng():
+        with self._training_precision(inputs.state.device):
+            if not self.training:
                 loss = self.model.loss(inputs, actions, is_pad, reduction)
-            self.training_forward_passes += 1
-        return loss, ({"loss": loss.item()} if reduction == "mean" else {})
+            else:
+                self._warn_once_if_the_vlm_lr_group_is_missing()
+                self._apply_freeze_schedule()
+                with self._step_rng():
+                    loss = self.model.loss(inputs, actions, is_pad, reduction)
+                self.training_forward_passes += 1
+        return loss.float(), ({"loss": loss.item()} if reduction == "mean" else {})
 
     def predict_action_chunk(
         self,
@@ -280,6 +308,24 @@ class SimVLAPolicy(PreTrainedPolicy):
         return split(action, self.config.action_layout or [("action", self.config.action_dim)])
 
     # --- training schedule -----------------------------------------------------------------------------
+    def _training_precision(self, device: torch.device):
+        """`dtype` (T7: bf16) as autocast around the loss. LeRobot 0.6.1's lerobot-train turns policy.dtype
+        into accelerate's autocast; LeRobot main reads --accelerator.mixed_precision instead (default "no").
+        So the policy opens the autocast itself when none is active: bf16 on both, and an outer autocast
+        (accelerate's, a user's) is left as it is."""
+        dtype = self.config.dtype
+        if dtype == "float32" or torch.is_autocast_enabled(device.type):
+            return contextlib.nullcontext()
+        if dtype == "float16":
+            raise ValueError(
+                "dtype=float16 trains with a loss scaler, which only accelerate provides: on LeRobot main "
+                "pass --accelerator.mixed_precision=fp16 too (or use --policy.dtype=bfloat16, the default)"
+            )
+        if not self._announced_precision:
+            logger.info("SimVLA computes its loss under bf16 autocast (policy.dtype=bfloat16)")
+            self._announced_precision = True
+        return torch.autocast(device.type, dtype=torch.bfloat16)
+
     @contextlib.contextmanager
     def _step_rng(self):
         """Fork the global RNG and seed it from (train_seed, forward count, rank): noise, t and dropout of
@@ -344,23 +390,20 @@ class SimVLAPolicy(PreTrainedPolicy):
 
     # --- save / load -----------------------------------------------------------------------------------
     def _save_pretrained(self, save_directory: Path, state_dict=None) -> None:
+        """LeRobot's save (config.json with vlm/, model.safetensors); `state_dict`: LeRobot 0.6.1 only."""
         if self._weights_in_bf16():
             raise ValueError(
                 "this policy's weights were cast to bf16 for inference (inference_autocast_bf16=True), so "
                 "saving it would write rounded weights: save from a policy loaded without that switch"
             )
-        super()._save_pretrained(save_directory, state_dict=state_dict)
-        save_vlm_files(save_directory, self.vlm_config, self.prepare_inputs.tokenizer)
+        save_base_policy(self, save_directory, state_dict)
 
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
+        """LeRobot 0.6.1's card method (main renders the card with a free function: compat.py)."""
         card = super().generate_model_card(
             dataset_repo_id, model_type, license, tags, cfg=cfg, dataset_meta=dataset_meta
         )
-        if not Path(self.config.vlm_model_name).exists():  # a hub id (a local VLM dir is no base model)
-            card.data.base_model = self.config.vlm_model_name
-        head_params = sum(p.numel() for p in self.model.head.parameters())
-        card.text += model_card_text(self.config, self.vlm_config.model_type, head_params, dataset_repo_id)
-        return card
+        return add_simvla_card_section(card, self.config, dataset_repo_id)
 
     @classmethod
     def from_pretrained(

@@ -19,6 +19,9 @@ class VLMBackbone(nn.Module):
     hidden_size: int
     patch_multiple: int  # image side must be a multiple of this
     max_image_size: int | None = None
+    # Its transformer-layer classes, FSDP2's wrap units (the names of each variant; those present are used).
+    # Not transformers' `_no_split_modules`: Idefics3's names attention modules and a missing decoder layer.
+    layer_classes: tuple[str, ...] = ()
 
     def encode_views(self, pixels: torch.Tensor) -> torch.Tensor:  # (N, 3, S, S) -> (N, T, D)
         raise NotImplementedError
@@ -65,6 +68,8 @@ class SmolVLMBackbone(VLMBackbone):
     Z_t is the LM's last hidden state (after its final norm) over all tokens, as in the authors' code; the LM
     stays causal, so with right-padded text the pads change only their own positions."""
 
+    layer_classes = ("Idefics3EncoderLayer", "SmolVLMEncoderLayer", "LlamaDecoderLayer")
+
     def __init__(self, model: nn.Module):
         super().__init__()
         self.model = model  # Idefics3Model / SmolVLMModel: vision_model, connector, text_model
@@ -89,6 +94,8 @@ class SmolVLMBackbone(VLMBackbone):
 
 class Florence2Backbone(VLMBackbone):
     """Florence-2: DaViT + projector per view → [views | text] through the BART encoder; decoder dropped."""
+
+    layer_classes = ("Florence2VisionBlock", "BartEncoderLayer")
 
     def __init__(self, model: nn.Module):
         super().__init__()

@@ -119,6 +119,26 @@ def run_cli(
     return proc
 
 
+def render_card(policy, dataset_repo_id: str = "local/tiny", dataset_meta=None, steps: int = 2):
+    """The model card LeRobot renders when it publishes `policy`: LeRobot 0.6.1's policy method, or main's
+    free function (which the plugin wraps); tags and license come from the policy's config on both."""
+    from types import SimpleNamespace
+
+    from lerobot_policy_simvla.compat import CARD_IS_A_POLICY_METHOD
+
+    c = policy.config
+    train = SimpleNamespace(
+        dataset=SimpleNamespace(repo_id=dataset_repo_id), steps=steps, batch_size=7, seed=3, optimizer=None
+    )
+    if CARD_IS_A_POLICY_METHOD:
+        return policy.generate_model_card(
+            dataset_repo_id, "simvla", c.license, c.tags, cfg=train, dataset_meta=dataset_meta
+        )
+    from lerobot.common.train_utils import generate_model_card
+
+    return generate_model_card(c, cfg=train, dataset_meta=dataset_meta)
+
+
 def make_config(vlm_dir: Path, **overrides):
     from lerobot.configs import FeatureType, PolicyFeature
 

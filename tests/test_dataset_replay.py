@@ -182,7 +182,6 @@ def lerobot_eval(policy: Path, root: Path, out: Path, *extra: str) -> tuple[dict
         f"--policy.path={policy}",
         "--policy.device=cpu",
         "--env.type=dataset_replay",
-        "--env.discover_packages_path=lerobot_policy_simvla.envs",
         f"--env.root={root}",
         f"--env.episodes={HELD_OUT}",
         f"--output_dir={out}",

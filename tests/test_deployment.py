@@ -6,7 +6,7 @@ import json
 
 import pytest
 import torch
-from conftest import make_batch, make_config, run_cli, tiny_policy_flags, train_two_steps
+from conftest import make_batch, make_config, render_card, run_cli, tiny_policy_flags, train_two_steps
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
 from lerobot_policy_simvla import SimVLAConfig, SimVLAPolicy
@@ -151,34 +151,29 @@ def test_train_and_predict_with_a_camera_missing(tiny_smolvlm):
 # --- model card -----------------------------------------------------------------------------------------
 def test_model_card_names_the_vlm_as_base_model_and_describes_the_head(tiny_smolvlm, monkeypatch):
     monkeypatch.setattr("huggingface_hub.ModelCard.validate", lambda self, *a, **k: None)  # an online service
-    policy = tiny_policy(tiny_smolvlm)
-    card = policy.generate_model_card("local/tiny", "simvla", None, ["libero"])
+    policy = tiny_policy(tiny_smolvlm, tags=["libero"])
+    card = render_card(policy)
     assert card.data.base_model is None  # the VLM came from a local folder: no hub model to name
     policy.config.vlm_model_name = "HuggingFaceTB/SmolVLM-500M-Instruct"
-    card = policy.generate_model_card("local/tiny", "simvla", None, ["libero"])
+    card = render_card(policy)
     assert card.data.base_model == "HuggingFaceTB/SmolVLM-500M-Instruct"
     assert "base_model: HuggingFaceTB/SmolVLM-500M-Instruct" in str(card)  # the card's YAML header
     assert {"robotics", "lerobot", "simvla", "libero"} <= set(card.data.tags)
-    head_params = sum(p.numel() for p in policy.model.head.parameters())
-    assert f"({head_params / 1e6:.1f} M params)" in card.text and "concat, hidden 32, depth 2" in card.text
+    assert "concat, hidden 32, depth 2, heads 4" in card.text and "images 64 px" in card.text
 
 
 def test_model_card_keeps_lerobots_card_and_adds_simvlas(tiny_smolvlm, tiny_dataset, monkeypatch):
     """LeRobot's card (license, dataset, training table) with SimVLA's section appended, not replacing it."""
-    from types import SimpleNamespace
-
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 
     monkeypatch.setattr("huggingface_hub.ModelCard.validate", lambda self, *a, **k: None)
-    train = SimpleNamespace(steps=12345, batch_size=7, seed=3, optimizer=None)
     meta = LeRobotDatasetMetadata("local/tiny", root=tiny_dataset)
-    card = tiny_policy(tiny_smolvlm).generate_model_card(
-        "local/tiny", "simvla", "mit", None, cfg=train, dataset_meta=meta
-    )
+    card = render_card(tiny_policy(tiny_smolvlm, license="mit"), dataset_meta=meta, steps=12345)
     assert card.data.license == "mit" and card.data.datasets == "local/tiny"
     assert "| Training steps | 12345 |" in card.text  # LeRobot's part, from cfg
     assert f"**Episodes:** {meta.total_episodes}" in card.text  # LeRobot's part, from dataset_meta
-    assert "## SimVLA" in card.text and "(idefics3)" in card.text and "`local/tiny`" in card.text
+    assert "## SimVLA" in card.text and "`local/tiny`" in card.text
+    assert card.text.count("## SimVLA") == 1
 
 
 # --- LoRA / PEFT ----------------------------------------------------------------------------------------

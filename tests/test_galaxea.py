@@ -10,6 +10,7 @@ from galaxea import GALAXEA_ACTION_KEYS, GALAXEA_STATE_KEYS, write_synthetic_gal
 
 from lerobot_policy_simvla import SimVLAPolicy
 from lerobot_policy_simvla.dataset_tools.merge_keys import merge_dataset
+from lerobot_policy_simvla.presets import preset_path
 
 CAMERAS = (
     '["observation.images.head_rgb","observation.images.left_wrist_rgb","observation.images.right_wrist_rgb"]'
@@ -38,7 +39,7 @@ def test_train_with_the_galaxea_preset_and_replay_eval(merged, tiny_florence2, t
     )
     ckpt = train_two_steps(
         tmp_path / "run",
-        "--config_path=configs/simvla_galaxea_r1lite.json",
+        f"--config_path={preset_path('galaxea_r1lite')}",
         "--dataset.repo_id=local/galaxea_edited",
         f"--dataset.root={edited}",
         "--dataset.video_backend=pyav",

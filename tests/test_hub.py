@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import make_batch, run_cli
+from conftest import make_batch, render_card, run_cli
 
 from lerobot_policy_simvla import SimVLAPolicy
 
@@ -97,10 +97,9 @@ def test_model_card_describes_the_policy(trained_checkpoint, monkeypatch):
     )  # an online hub service
     policy = SimVLAPolicy.from_pretrained(trained_checkpoint)
     policy.config.repo_id = REPO
-    text = policy.generate_model_card("local/tiny", "simvla", None, None).text
+    text = render_card(policy).text
     for fragment in [
         "SimVLA",
-        "idefics3",
         "concat, hidden 32, depth 2, heads 4",
         "H = 10",
         "5 actions executed",

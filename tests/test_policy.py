@@ -333,11 +333,18 @@ def test_training_forward_passes_count_one_per_training_forward(tiny_smolvlm):
 
 
 def test_save_pretrained_writes_the_given_state_dict(policy, tmp_path):
-    """lerobot-train saves the accelerator's unwrapped state dict, which may differ from the module's."""
+    """LeRobot 0.6.1's lerobot-train saves the accelerator's unwrapped state dict, which may differ from the
+    module's; LeRobot main gathers it inside its own save and takes none, so passing one is refused."""
     from safetensors.torch import load_file
+
+    from lerobot_policy_simvla.compat import SAVE_TAKES_STATE_DICT
 
     state = {k: v.clone() for k, v in policy.state_dict().items()}
     state["model.head.norm.bias"] += 1.0
+    if not SAVE_TAKES_STATE_DICT:  # LeRobot main
+        with pytest.raises(ValueError, match="takes no state_dict"):
+            policy._save_pretrained(tmp_path, state_dict=state)
+        return
     policy._save_pretrained(tmp_path, state_dict=state)
     saved = load_file(tmp_path / "model.safetensors")
     assert torch.equal(saved["model.head.norm.bias"], state["model.head.norm.bias"])

@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 from conftest import BIN, make_config
+from lerobot.policies.pretrained import PreTrainedPolicy
 
 from lerobot_policy_simvla import SimVLAPolicy, make_simvla_pre_post_processors
 
@@ -64,37 +65,41 @@ def read_jsonl(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
 
 
+def rollout_command(checkpoint: Path, tmp_path: Path, duration: float, *flags: str) -> dict:
+    """subprocess keyword arguments for lerobot-rollout on the fake robot, logging to tmp_path."""
+    pythonpath = os.pathsep.join(p for p in (str(PLUGINS), os.environ.get("PYTHONPATH")) if p)
+    chunks = tmp_path / "chunks.jsonl"
+    args = [
+        str(BIN / "lerobot-rollout"),
+        "--strategy.type=base",  # no dataset, nothing recorded or pushed
+        "--robot.type=simvla_fake",
+        f"--robot.action_log={tmp_path / 'actions.jsonl'}",
+        f"--robot.calibration_dir={tmp_path / 'calibration'}",
+        f"--policy.path={checkpoint}",
+        "--task=pick up the black bowl",
+        f"--fps={FPS}",
+        f"--duration={duration}",
+        "--play_sounds=false",
+        "--return_to_initial_position=false",  # its 3 s of interpolated actions would also be logged
+        *flags,
+    ]
+    env = {**os.environ, "PYTHONPATH": pythonpath, "SIMVLA_FAKE_CHUNK_LOG": str(chunks)}
+    return dict(args=args, text=True, cwd=tmp_path, env=env)
+
+
 def run_rollout(checkpoint: Path, tmp_path: Path, *flags: str):
     actions, chunks = tmp_path / "actions.jsonl", tmp_path / "chunks.jsonl"
-    pythonpath = os.pathsep.join(p for p in (str(PLUGINS), os.environ.get("PYTHONPATH")) if p)
     start = time.monotonic()
     proc = subprocess.run(
-        [
-            str(BIN / "lerobot-rollout"),
-            "--strategy.type=base",  # no dataset, nothing recorded or pushed
-            "--robot.type=simvla_fake",
-            f"--robot.action_log={actions}",
-            f"--robot.calibration_dir={tmp_path / 'calibration'}",
-            f"--policy.path={checkpoint}",
-            "--task=pick up the black bowl",
-            f"--fps={FPS}",
-            f"--duration={DURATION}",
-            "--play_sounds=false",
-            "--return_to_initial_position=false",  # its 3 s of interpolated actions would also be logged
-            *flags,
-        ],
-        capture_output=True,
-        text=True,
-        timeout=BOUND_S,
-        cwd=tmp_path,
-        env={**os.environ, "PYTHONPATH": pythonpath, "SIMVLA_FAKE_CHUNK_LOG": str(chunks)},
+        **rollout_command(checkpoint, tmp_path, DURATION, *flags), capture_output=True, timeout=BOUND_S
     )
     elapsed = time.monotonic() - start
     log = f"{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
     assert proc.returncode == 0, f"lerobot-rollout failed ({proc.returncode}) after {elapsed:.0f} s:\n{log}"
     assert "Duration limit reached" in proc.stderr, log
     assert "Traceback" not in proc.stderr and "RTC inference error" not in proc.stderr, log
-    return read_jsonl(actions), read_jsonl(chunks), log
+    chunk_records = [r for r in read_jsonl(chunks) if "event" not in r]  # not the drop_queued_actions lines
+    return read_jsonl(actions), chunk_records, log
 
 
 def check_actions(actions: list[dict], keys: list[str], log: str) -> None:
@@ -145,3 +150,49 @@ def test_rollout_rtc(robot_checkpoint, tmp_path):
         assert chunk["prev_len"] == EXECUTION_HORIZON and chunk["inference_delay"] >= 1, chunk
         # ...and its first inference_delay actions are guided onto it (normalised units; unguided ~1)
         assert chunk["prefix_gap"] < 0.2, chunk
+
+
+def wait_for(condition, what: str, proc: subprocess.Popen, timeout_s: float = 120) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            raise AssertionError(f"lerobot-rollout never got to: {what}\n{proc.stdout.read()[-6000:]}")
+        time.sleep(0.2)
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.skipif(
+    not hasattr(PreTrainedPolicy, "drop_queued_actions"), reason="interactive rollout is LeRobot main's"
+)
+def test_interactive_rollout_drops_the_queued_actions_when_the_task_changes(robot_checkpoint, tmp_path):
+    """lerobot-rollout --interactive=true, the operator typing /start, then a new instruction mid-run: the
+    actions SimVLA queued under the old one are dropped (LeRobot's drop_queued_actions clears the policy's
+    _action_queue), and the next chunk is planned for the new instruction."""
+    checkpoint, _, config = robot_checkpoint
+    actions, chunks = tmp_path / "actions.jsonl", tmp_path / "chunks.jsonl"
+    new_task = "put the bowl on the plate"
+    command = rollout_command(checkpoint, tmp_path, 0, "--inference.type=sync", "--interactive=true")
+    proc = subprocess.Popen(
+        **command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT
+    )
+    try:
+        proc.stdin.write("/start\n")
+        proc.stdin.flush()
+        wait_for(lambda: len(read_jsonl(actions)) >= 2 * config.n_action_steps, "actions under /start", proc)
+        proc.stdin.write(f"/subtask {new_task}\n")
+        proc.stdin.flush()
+        wait_for(lambda: any(new_task in str(r.get("task")) for r in read_jsonl(chunks)), "a new chunk", proc)
+        proc.stdin.write("/stop\n")
+        proc.stdin.close()
+        assert proc.wait(timeout=60) == 0, proc.stdout.read()[-6000:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    records = read_jsonl(chunks)
+    drops = [i for i, r in enumerate(records) if r.get("event") == "drop"]
+    assert drops, records
+    assert records[drops[0]]["queued_after"] == 0, records[drops[0]]
+    before, after = records[: drops[0]], [r for r in records[drops[0] :] if "event" not in r]
+    assert before and all("pick up the black bowl" in str(r["task"]) for r in before if "event" not in r)
+    assert after and new_task in str(after[0]["task"]), after[:2]

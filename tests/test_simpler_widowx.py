@@ -34,6 +34,7 @@ from lerobot_policy_simvla.envs.simpler_widowx import (
     matrix_to_euler_sxyz,
     quat_wxyz_to_matrix,
 )
+from lerobot_policy_simvla.presets import preset_path
 
 REPO = Path(__file__).resolve().parents[1]
 CARROT = "PutCarrotOnPlateInScene-v1"
@@ -182,13 +183,13 @@ def test_config_features_match_bridge_orig_lerobot():
     ],
 )
 def test_table7_presets_parse_as_lerobot_train_reads_them(preset, repo_id, camera, steps, tmp_path):
-    """`lerobot-train --config_path=configs/<preset>` parses with `TrainPipelineConfig.from_pretrained`, then
-    `validate()`, which also builds the optimizer and scheduler presets. (`--policy.type=simvla` is
+    """`lerobot-train --config_path=$(simvla-preset <name>)` parses with TrainPipelineConfig.from_pretrained,
+    then `validate()`, which also builds the optimizer and scheduler presets. (`--policy.type=simvla` is
     registered: this module imports lerobot_policy_simvla, as lerobot-train's plugin discovery does.)"""
     from lerobot.configs.train import TrainPipelineConfig
 
     cfg = TrainPipelineConfig.from_pretrained(
-        REPO / "configs" / preset, cli_args=[f"--output_dir={tmp_path / 'o'}"]
+        preset_path(preset), cli_args=[f"--output_dir={tmp_path / 'o'}"]
     )
     cfg.validate()
     policy = cfg.policy
@@ -364,7 +365,7 @@ def test_train_on_bridge_schema_and_lerobot_eval(simpler, tiny_smolvlm, tmp_path
     dataset = write_bridge_dataset(tmp_path / "bridge")
     ckpt = train_two_steps(
         tmp_path / "run",
-        f"--config_path={REPO / 'configs' / 'simvla_widowx.json'}",
+        f"--config_path={preset_path('widowx')}",
         "--dataset.repo_id=local/bridge_tiny",
         f"--dataset.root={dataset}",
         *tiny_policy_flags(tiny_smolvlm),

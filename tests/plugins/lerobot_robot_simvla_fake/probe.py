@@ -33,6 +33,7 @@ def install_chunk_probe(path: str) -> None:
             "shape": list(chunk.shape),
             "finite": bool(chunk.isfinite().all()),
             "rtc_enabled": self.config.rtc_enabled,
+            "task": batch.get("task"),
         }
         if prev is not None and delay:
             d = min(delay, prev.shape[-2], chunk.shape[-2])
@@ -43,5 +44,18 @@ def install_chunk_probe(path: str) -> None:
             f.write(json.dumps(record) + "\n")
         return chunk
 
+    def drop_queued_actions(self):  # LeRobot main's hook, called by the rollout when the task changes
+        before = len(self._action_queue)
+        super(SimVLAPolicy, self).drop_queued_actions()
+        with open(path, "a") as f:
+            f.write(
+                json.dumps(
+                    {"event": "drop", "queued_before": before, "queued_after": len(self._action_queue)}
+                )
+            )
+            f.write("\n")
+
     predict_action_chunk._simvla_fake_probe = True
     SimVLAPolicy.predict_action_chunk = predict_action_chunk
+    if hasattr(SimVLAPolicy, "drop_queued_actions"):
+        SimVLAPolicy.drop_queued_actions = drop_queued_actions

@@ -1,0 +1,382 @@
+"""LeRobot 0.6.1 (PyPI) and LeRobot main (the next release): every difference the plugin handles, tested.
+
+.ci/run runs this file in both environments. A test of a feature that only one LeRobot has says so in its
+skip reason; the other environment runs it. SIMVLA_OTHER_PYTHON (set by .ci/run) is the Python of the other
+environment, for the checkpoints that must load across the two.
+"""
+
+import importlib.util
+import inspect
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from conftest import make_batch, make_config, run_cli, tiny_policy_flags, train_two_steps
+from lerobot.policies.pretrained import PreTrainedPolicy
+
+from lerobot_policy_simvla import SimVLAPolicy
+from lerobot_policy_simvla.compat import CARD_IS_A_POLICY_METHOD, SAVE_TAKES_STATE_DICT
+
+ON_MAIN = hasattr(PreTrainedPolicy, "drop_queued_actions")  # the newest of main's policy hooks used here
+only_main = pytest.mark.skipif(not ON_MAIN, reason="a LeRobot main feature: LeRobot 0.6.1 has none")
+OTHER_PYTHON = os.environ.get("SIMVLA_OTHER_PYTHON")
+
+
+# --- canary: what of LeRobot the plugin relies on ------------------------------------------------------
+def _parameters(fn) -> list[str]:
+    return list(inspect.signature(fn).parameters)
+
+
+def _source_of(module: str) -> str:
+    """A LeRobot module's text, without importing it (lerobot.envs.libero imports LIBERO itself)."""
+    return Path(importlib.util.find_spec(module).origin).read_text()
+
+
+def lerobot_contract() -> dict[str, bool]:
+    """Each entry: a name, signature or private detail of LeRobot that the plugin reads (and where), and
+    whether this LeRobot has it. A new LeRobot that changes one fails the canary with the entry's name."""
+    from lerobot.async_inference import constants
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.envs import utils as env_utils
+    from lerobot.policies.common.flow_matching import euler_integrate
+    from lerobot.policies.factory import make_policy
+    from lerobot.processor import ProcessorStepRegistry
+    from lerobot.utils import import_utils
+
+    rtc_kwargs = {
+        "rtc_processor",
+        "rtc_enabled",
+        "inference_delay",
+        "prev_chunk_left_over",
+        "execution_horizon",
+    }
+    step_names = {"rename_observations_processor", "device_processor", "normalizer_processor"}
+    libero = _source_of("lerobot.envs.libero")
+    c = {}
+    c["PreTrainedPolicy._save_pretrained(self, save_directory[, state_dict]) (compat.py)"] = _parameters(
+        PreTrainedPolicy._save_pretrained
+    ) in (["self", "save_directory", "state_dict"], ["self", "save_directory"])
+    c["PreTrainedConfig._save_pretrained(self, save_directory) (SimVLAConfig adds vlm/)"] = _parameters(
+        PreTrainedConfig._save_pretrained
+    ) == ["self", "save_directory"]
+    c["euler_integrate(fn, noise, num_steps, *, rtc_processor, ...) (SimVLA.sample_actions)"] = (
+        rtc_kwargs <= set(_parameters(euler_integrate))
+    )
+    c["make_policy fills config.action_feature_names from the dataset"] = "action_feature_names" in (
+        inspect.getsource(make_policy)
+    )
+    c["processor steps registered by name (lerobot-eval and fine-tuning override them)"] = (
+        step_names | {"unnormalizer_processor"}
+    ) <= set(ProcessorStepRegistry.list())
+    c["lerobot.envs.libero: _select_task_ids, TASK_SUITE_MAX_STEPS (envs/libero_pro_sim.py)"] = (
+        "def _select_task_ids(" in libero and "TASK_SUITE_MAX_STEPS" in libero
+    )
+    c["lerobot.envs.utils: _LazyAsyncVectorEnv, parse_camera_names (envs/libero_pro_sim.py)"] = hasattr(
+        env_utils, "_LazyAsyncVectorEnv"
+    ) and hasattr(env_utils, "parse_camera_names")
+    server = _source_of("lerobot.async_inference.policy_server")  # importing it writes logs/ into the cwd
+    c["policy_server: SUPPORTED_POLICIES (a list from .constants), serve() (tools/policy_server.py)"] = (
+        isinstance(constants.SUPPORTED_POLICIES, list)
+        and "from .constants import SUPPORTED_POLICIES" in server
+        and "\ndef serve(" in server
+    )
+    c["the torchcodec fallback message of get_safe_default_video_backend (__init__.py)"] = (
+        "'torchcodec' is installed but cannot be loaded"
+        in inspect.getsource(import_utils.get_safe_default_video_backend)
+    )
+    if CARD_IS_A_POLICY_METHOD:  # LeRobot 0.6.1
+        c["PreTrainedPolicy.generate_model_card(dataset_repo_id, ...) (SimVLAPolicy overrides it)"] = (
+            _parameters(PreTrainedPolicy.generate_model_card)[1:]
+            == ["dataset_repo_id", "model_type", "license", "tags", "cfg", "dataset_meta"]
+        )
+    else:
+        from lerobot.common import train_utils
+
+        c["train_utils.generate_model_card(model_cfg, cfg, dataset_meta) (compat.add_to_model_card)"] = (
+            _parameters(train_utils.generate_model_card) == ["model_cfg", "cfg", "dataset_meta"]
+            and "generate_model_card(" in inspect.getsource(train_utils.publish_trained_model)
+        )
+    if ON_MAIN:
+        from lerobot.distributed import factory
+
+        c["set_fsdp_wrap_modules reads _fsdp_wrap_modules from the class (SimVLAPolicy.__init__)"] = (
+            'getattr(type(policy), "_fsdp_wrap_modules"' in inspect.getsource(factory.set_fsdp_wrap_modules)
+        )
+        c["PreTrainedPolicy._action_queue_attrs names _action_queue (drop_queued_actions)"] = (
+            "_action_queue" in PreTrainedPolicy._action_queue_attrs
+        )
+        c["make_policy(..., defer_weight_load) (the DCP resume; checkpoint_vlm_dir)"] = (
+            "defer_weight_load" in _parameters(make_policy)
+        )
+    return c
+
+
+def test_canary_lerobot_names_and_signatures_the_plugin_relies_on():
+    import lerobot
+
+    broken = [name for name, ok in lerobot_contract().items() if not ok]
+    assert not broken, f"LeRobot {lerobot.__version__} changed what the plugin relies on:\n  " + "\n  ".join(
+        broken
+    )
+
+
+def test_the_compat_flags_match_this_lerobot():
+    assert SAVE_TAKES_STATE_DICT is (not ON_MAIN)
+    assert CARD_IS_A_POLICY_METHOD is (not ON_MAIN)
+
+
+# --- training precision: dtype=bfloat16 trains in bf16 on both ------------------------------------------
+def linear_output_dtypes(policy: SimVLAPolicy, batch: dict) -> set[torch.dtype]:
+    dtypes, hooks = set(), []
+    for module in policy.modules():
+        if isinstance(module, torch.nn.Linear):
+            hooks.append(module.register_forward_hook(lambda m, i, out: dtypes.add(out.dtype)))
+    try:
+        loss, _ = policy.forward(batch)
+    finally:
+        for h in hooks:
+            h.remove()
+    assert loss.dtype == torch.float32 and torch.isfinite(loss)
+    return dtypes
+
+
+@pytest.mark.parametrize(("dtype", "expected"), [("bfloat16", torch.bfloat16), ("float32", torch.float32)])
+def test_forward_runs_its_matmuls_in_the_configs_dtype_without_an_outer_autocast(
+    tiny_smolvlm, dtype, expected
+):
+    """LeRobot main's lerobot-train opens no autocast (--accelerator.mixed_precision defaults to "no"): the
+    policy's own forward must honour dtype, or the default would silently train in fp32."""
+    assert not torch.is_autocast_enabled("cpu")
+    policy = SimVLAPolicy(make_config(tiny_smolvlm, dtype=dtype)).train()
+    assert linear_output_dtypes(policy, make_batch()) == {expected}
+
+
+def test_an_outer_autocast_is_left_as_it_is_and_fp16_without_a_scaler_is_refused(tiny_smolvlm):
+    policy = SimVLAPolicy(make_config(tiny_smolvlm, dtype="float32")).train()
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # accelerate's, on LeRobot 0.6.1 or with the flag
+        assert linear_output_dtypes(policy, make_batch()) == {torch.bfloat16}
+    fp16 = SimVLAPolicy(make_config(tiny_smolvlm, dtype="float16")).train()
+    with pytest.raises(ValueError, match="--accelerator.mixed_precision=fp16"):
+        fp16.forward(make_batch())
+
+
+# --- FSDP2 wrap units, vlm/ with every save, the VLM of a DCP resume -------------------------------------
+@pytest.mark.parametrize("backbone", ["tiny_smolvlm", "tiny_florence2"])
+def test_fsdp_wrap_units_name_layers_the_model_has_on_each_backbone(backbone, request):
+    """LeRobot main reads `_fsdp_wrap_modules` from the class and accelerate raises on a name the model
+    does not contain: the list is built from the backbone the policy loaded."""
+    from accelerate.utils.dataclasses import get_module_class_from_name
+
+    policy = SimVLAPolicy(make_config(request.getfixturevalue(backbone)))
+    units = type(policy)._fsdp_wrap_modules
+    expected = {
+        "tiny_smolvlm": ["Block", "Idefics3EncoderLayer", "LlamaDecoderLayer"],
+        "tiny_florence2": ["BartEncoderLayer", "Block", "Florence2VisionBlock"],
+    }[backbone]
+    assert units == expected
+    for name in units:
+        assert get_module_class_from_name(policy, name) is not None, name
+
+
+def test_every_save_of_the_config_writes_vlm(tiny_smolvlm, tmp_path):
+    """LeRobot main's DCP-only and PEFT checkpoints save the policy's config but not its weights file."""
+    policy = SimVLAPolicy(make_config(tiny_smolvlm))
+    policy.config.save_pretrained(tmp_path)
+    assert (tmp_path / "config.json").is_file()
+    assert (tmp_path / "vlm" / "config.json").is_file() and (tmp_path / "vlm" / "tokenizer.json").is_file()
+
+
+def test_a_policy_built_from_a_checkpoints_config_takes_the_checkpoints_vlm(trained_checkpoint, tiny_dataset):
+    """The DCP resume of LeRobot main builds the policy without from_pretrained; its VLM must come from the
+    checkpoint's vlm/, not from `vlm_model_name` (here a folder that no longer exists)."""
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+
+    from lerobot_policy_simvla.checkpoint import load_config
+
+    config = load_config(trained_checkpoint)
+    config.pretrained_path = trained_checkpoint
+    config.vlm_model_name = "/nonexistent/vlm"
+    config.load_vlm_weights = True  # would download or fail if the checkpoint's vlm/ were not used
+    if ON_MAIN:
+        from lerobot.policies.factory import make_policy
+
+        meta = LeRobotDatasetMetadata("local/tiny", root=tiny_dataset)
+        policy = make_policy(config, ds_meta=meta, defer_weight_load=True)
+    else:
+        policy = SimVLAPolicy(config)
+    reference = SimVLAPolicy.from_pretrained(trained_checkpoint)
+    assert [n for n, _ in policy.named_parameters()] == [n for n, _ in reference.named_parameters()]
+
+
+@only_main
+def test_only_the_main_rank_writes_files(tiny_smolvlm, tmp_path, monkeypatch):
+    """LeRobot main calls save_pretrained on every rank (FSDP2 gathers collectively): rank 0 writes."""
+    import lerobot.distributed.utils as dist_utils
+
+    policy = SimVLAPolicy(make_config(tiny_smolvlm))
+    monkeypatch.setattr(dist_utils, "is_main_process", lambda: False)
+    policy.save_pretrained(tmp_path / "other_rank")
+    assert not (tmp_path / "other_rank").exists() or not any((tmp_path / "other_rank").iterdir())
+    monkeypatch.setattr(dist_utils, "is_main_process", lambda: True)
+    policy.save_pretrained(tmp_path / "rank0")
+    assert (tmp_path / "rank0" / "model.safetensors").is_file() and (tmp_path / "rank0" / "vlm").is_dir()
+
+
+# --- config fields across the two LeRobots ---------------------------------------------------------------
+def test_action_feature_names_come_from_the_dataset(trained_checkpoint):
+    from lerobot_policy_simvla.checkpoint import load_config
+
+    assert load_config(trained_checkpoint).action_feature_names == [f"a{i}" for i in range(7)]
+
+
+def test_a_config_with_a_field_of_a_newer_lerobot_names_the_field(trained_checkpoint, tmp_path):
+    """LeRobot main's RTCConfig has `mode`; LeRobot 0.6.1 cannot read it and must say which field."""
+    import shutil
+
+    from lerobot_policy_simvla.checkpoint import load_config
+
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(trained_checkpoint, ckpt)
+    config = json.loads((ckpt / "config.json").read_text())
+    config["rtc_config"] = {"enabled": True, "mode": "guided", "execution_horizon": 10}
+    (ckpt / "config.json").write_text(json.dumps(config))
+    if ON_MAIN:
+        assert load_config(ckpt).rtc_config.mode == "guided"
+    else:
+        with pytest.raises(ValueError, match=r"`mode`.*not valid for RTCConfig.*newer LeRobot"):
+            load_config(ckpt)
+
+
+ACTIONS_OF = """
+import sys, torch, lerobot
+sys.path.insert(0, "tests")
+from conftest import make_batch
+from lerobot_policy_simvla import SimVLAPolicy
+policy = SimVLAPolicy.from_pretrained(sys.argv[1])
+noise = torch.randn(2, 10, 7, generator=torch.Generator().manual_seed(0))
+actions = policy.predict_action_chunk(make_batch(), noise=noise)
+print("LEROBOT", lerobot.__version__, "ACTIONS", actions.flatten().tolist())
+"""
+
+
+def actions_under(python: str, checkpoint: Path) -> tuple[str, torch.Tensor]:
+    """(LeRobot version, predicted actions at a fixed noise) of `checkpoint` loaded by `python`'s venv."""
+    proc = subprocess.run(
+        [python, "-c", ACTIONS_OF, str(checkpoint)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=Path(__file__).parents[1],
+    )
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    version, actions = re.search(r"LEROBOT (\S+) ACTIONS (\[.*\])", proc.stdout).groups()
+    return version, torch.tensor(json.loads(actions))
+
+
+@pytest.mark.skipif(OTHER_PYTHON is None, reason="SIMVLA_OTHER_PYTHON (the other LeRobot's venv) not set")
+def test_checkpoints_load_across_the_two_lerobots_with_the_same_actions(tiny_dataset, tiny_smolvlm, tmp_path):
+    """Trained by this LeRobot's lerobot-train and by the other's; each loaded under both."""
+    flags = ["--policy.type=simvla", "--dataset.repo_id=local/tiny", f"--dataset.root={tiny_dataset}"]
+    flags += [*tiny_policy_flags(tiny_smolvlm), "--steps=2", "--batch_size=2", "--num_workers=0"]
+    for trainer in (sys.executable, OTHER_PYTHON):
+        out = tmp_path / Path(trainer).parents[1].name
+        proc = subprocess.run(
+            [
+                str(Path(trainer).parent / "lerobot-train"),
+                *flags,
+                "--wandb.enable=false",
+                f"--output_dir={out}",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+        assert proc.returncode == 0, proc.stderr[-4000:]
+        ckpt = out / "checkpoints" / "last" / "pretrained_model"
+        (here_version, here), (there_version, there) = (
+            actions_under(sys.executable, ckpt),
+            actions_under(OTHER_PYTHON, ckpt),
+        )
+        assert here_version != there_version  # really two LeRobots
+        assert torch.allclose(here, there, atol=1e-5), (trainer, (here - there).abs().max())
+
+
+# --- the real lerobot-train on this LeRobot: bf16 default, save, resume, fine-tune -----------------------
+def test_lerobot_train_defaults_to_bf16_then_resumes_and_fine_tunes(tiny_dataset, tiny_smolvlm, tmp_path):
+    flags = [f for f in tiny_policy_flags(tiny_smolvlm) if not f.startswith("--policy.dtype")]  # the default
+    common = ["--dataset.repo_id=local/tiny", f"--dataset.root={tiny_dataset}", "--num_workers=0"]
+    common += ["--batch_size=2", "--wandb.enable=false", "--log_freq=1"]
+    out = tmp_path / "run"
+    proc = run_cli(
+        "lerobot-train",
+        "--policy.type=simvla",
+        *flags,
+        *common,
+        "--steps=2",
+        "--save_freq=2",
+        f"--output_dir={out}",
+    )
+    log = proc.stdout + proc.stderr
+    if ON_MAIN:  # no accelerate autocast: the policy's own
+        assert "'mixed_precision': 'no'" in log and "loss under bf16 autocast" in log, log[-3000:]
+    assert "Traceback" not in log and "Likely causes" not in log  # the torchcodec block is one line now
+    resumed = run_cli(
+        "lerobot-train",
+        f"--config_path={out / 'checkpoints/last/pretrained_model/train_config.json'}",
+        "--resume=true",
+        "--steps=4",
+    )
+    assert "step:4 " in resumed.stdout + resumed.stderr
+    ckpt = out / "checkpoints" / "last" / "pretrained_model"
+    assert int(SimVLAPolicy.from_pretrained(ckpt).training_forward_passes) == 4
+    tuned = train_two_steps(
+        tmp_path / "ft", f"--policy.path={ckpt}", *common[:3], "--policy.push_to_hub=false"
+    )
+    assert (tuned / "vlm" / "tokenizer.json").is_file()
+    assert int(SimVLAPolicy.from_pretrained(tuned).training_forward_passes) == 6
+
+
+@only_main
+def test_gradient_accumulation_counts_micro_batches_as_forward_passes(tiny_dataset, tiny_smolvlm, tmp_path):
+    """`vlm_freeze_steps` and the per-step training noise count forward passes, one per micro-batch: under
+    --accelerator.gradient_accumulation.steps=k an optimizer step is k of them (docs/distributed.md)."""
+    ckpt = train_two_steps(
+        tmp_path / "run",
+        "--policy.type=simvla",
+        "--dataset.repo_id=local/tiny",
+        f"--dataset.root={tiny_dataset}",
+        *tiny_policy_flags(tiny_smolvlm),
+        "--accelerator.gradient_accumulation.steps=2",
+    )
+    assert int(SimVLAPolicy.from_pretrained(ckpt).training_forward_passes) == 2  # 2 loop steps = 1 update
+
+
+@only_main
+def test_ema_checkpoint_has_its_vlm_and_loads(tiny_dataset, tiny_smolvlm, tmp_path):
+    pytest.importorskip("diffusers", reason="--ema.enable needs the [ema] extra (diffusers)")
+    train_two_steps(
+        tmp_path / "run",
+        "--policy.type=simvla",
+        "--dataset.repo_id=local/tiny",
+        f"--dataset.root={tiny_dataset}",
+        *tiny_policy_flags(tiny_smolvlm),
+        "--ema.enable=true",
+        "--ema.update_after_step=0",
+    )
+    ema = tmp_path / "run" / "checkpoints" / "last" / "pretrained_model_ema"
+    assert (ema / "vlm" / "config.json").is_file() and (ema / "policy_preprocessor.json").is_file()
+    live = SimVLAPolicy.from_pretrained(tmp_path / "run" / "checkpoints" / "last" / "pretrained_model")
+    shadow = SimVLAPolicy.from_pretrained(ema)
+    differs = [
+        n
+        for (n, a), (_, b) in zip(live.named_parameters(), shadow.named_parameters(), strict=True)
+        if not torch.equal(a, b)
+    ]
+    assert differs, "the EMA copy equals the live weights: the shadow was not what got saved"
+    noise = torch.randn(2, 10, 7, generator=torch.Generator().manual_seed(0))
+    assert torch.isfinite(shadow.predict_action_chunk(make_batch(), noise=noise)).all()

@@ -92,7 +92,7 @@ def main(argv=None) -> dict:
     prepare_offline_libero()  # env vars and asset links are inherited by the CLI subprocesses below
     times = {}
 
-    t = stage(f"1/3 record {args.episodes} scripted demos (libero_spatial task 0)")
+    t = stage(f"1/4 record {args.episodes} scripted demos (libero_spatial task 0)")
     dataset = out / "dataset"
     if not (dataset / "meta" / "info.json").exists():
         # in its own process, so the simulator's threads end with it; demos start after the init states
@@ -116,7 +116,7 @@ def main(argv=None) -> dict:
         print(f"reusing {dataset}")
     times["record_s"] = round(time.monotonic() - t)
 
-    t = stage("2/3 train SimVLA with lerobot-train")
+    t = stage("2/4 train SimVLA with lerobot-train")
     vlm = args.vlm or str(build_tiny_smolvlm(out / "tiny_vlm"))
     train = out / "train"
     if not (train / "checkpoints" / "last").exists():

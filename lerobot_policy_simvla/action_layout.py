@@ -7,11 +7,6 @@ keep; the policy records the layout in its config at training time, so `SimVLAPo
 can hand each body part its own slice.
 """
 
-import json
-from pathlib import Path
-
-# Where datasets merged by earlier versions kept the layout (relative to the dataset root); still read.
-LEGACY_LAYOUT_FILE = "meta/simvla_key_layout.json"
 MERGED_TARGETS = ("observation.state", "action")
 
 Layout = list[tuple[str, int]]
@@ -40,13 +35,9 @@ def layout_from_names(names) -> Layout | None:
     return layout
 
 
-def read_layouts(features: dict, dataset_root: str | Path | None = None) -> dict[str, Layout] | None:
+def read_layouts(features: dict) -> dict[str, Layout] | None:
     """{target: layout} for the merged targets of a dataset's `features` (meta/info.json's), or None for
     a dataset that was not merged by simvla-merge-keys."""
-    legacy = None if dataset_root is None else Path(dataset_root) / LEGACY_LAYOUT_FILE
-    if legacy is not None and legacy.exists():
-        raw = json.loads(legacy.read_text())
-        return {target: [(key, int(dim)) for key, dim in layout] for target, layout in raw.items()}
     layouts = {}
     for target in MERGED_TARGETS:
         layout = layout_from_names((features.get(target) or {}).get("names"))

@@ -2,7 +2,7 @@
 
 LeRobot's default loading is lenient (strict=False, missing weights only warned about); the authors'
 checkpoints are reported to load half-initialised. Here every way a checkpoint can be wrong is an error
-that names the file and the fix, and weights saved under older names are mapped on load.
+that names the file and the fix.
 """
 
 import json
@@ -19,12 +19,6 @@ from safetensors.torch import load_file
 
 from .configuration_simvla import VLM_SUBDIR, SimVLAConfig
 
-# Weight names of checkpoints saved before the model moved into `SimVLAPolicy.model` (old prefix → new).
-LEGACY_PREFIXES = [
-    ("vlm.", "model.vlm."),
-    ("head.", "model.head."),
-    ("train_steps", "training_forward_passes"),
-]
 logger = logging.getLogger(__name__)
 
 
@@ -68,26 +62,12 @@ def load_config(path: Path) -> SimVLAConfig:
         ) from e
 
 
-def upgrade_weight_names(state_dict: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """Rename weights saved under LEGACY_PREFIXES; today's names pass unchanged."""
-    if any(k.startswith("model.") for k in state_dict):
-        return state_dict
-    renamed = {}
-    for key, tensor in state_dict.items():
-        for old, new in LEGACY_PREFIXES:
-            if key.startswith(old):
-                key = new + key[len(old) :]
-                break
-        renamed[key] = tensor
-    return renamed
-
-
 def load_weights(policy: torch.nn.Module, file: Path, strict: bool = True) -> None:
     """Load model.safetensors, turning every way it can fail into an error that names the problem."""
     if not file.is_file():
         raise FileNotFoundError(f"weights file {file} not found")
     try:
-        weights = upgrade_weight_names(load_file(file, device="cpu"))
+        weights = load_file(file, device="cpu")
     except SafetensorError as e:
         raise ValueError(
             f"{file} is truncated or corrupt ({e}); re-download or re-save the checkpoint"

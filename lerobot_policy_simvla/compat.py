@@ -1,7 +1,7 @@
 """Every place LeRobot 0.6.1 (PyPI) and LeRobot main (the next release) differ for this plugin.
 
 Each difference is detected by capability (a signature, an attribute), never by the version string, and
-each comment names the LeRobot that needs the branch. tests/test_lerobot_canary.py pins what is read here.
+each comment names the LeRobot that needs the branch. tests/test_lerobot_versions.py pins what is read here.
 """
 
 import functools

@@ -123,7 +123,6 @@ class SimVLAConfig(PreTrainedConfig):
     # --- speed / memory (same math) ------------------------------------------------------------------
     inference_autocast_bf16: bool = False  # bf16 inference: weights cast once, at the first chunk
     compile_model: bool = False  # torch.compile VLM encode, head velocity (rollout --use_torch_compile)
-    compile_head: bool | None = None  # the old name of compile_model: configs saved with it still load
     cuda_graph: bool = False  # CUDA only: each Euler step replays the head's velocity from a CUDA graph
     gradient_checkpointing: bool = False  # recompute VLM and head activations in backward: less memory
     optimizer_fused: bool = False  # torch's fused AdamW kernel: same update, ~3x faster optimizer step
@@ -145,8 +144,6 @@ class SimVLAConfig(PreTrainedConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        if self.compile_head is not None:  # a config saved before the rename
-            self.compile_model, self.compile_head = self.compile_model or self.compile_head, None
         try:
             self._fill_head_from_preset()
             self._validate()

@@ -152,6 +152,12 @@ class InputPreparer:
             tasks = [tasks] * batch_size
         if len(tasks) != batch_size:
             raise ValueError(f"got {len(tasks)} task strings for a batch of {batch_size}")
+        not_text = next((i for i, t in enumerate(tasks) if not isinstance(t, str)), None)
+        if not_text is not None:
+            raise ValueError(
+                f"task[{not_text}] is {tasks[not_text]!r}, not a string: every sample needs its instruction "
+                "(for samples that have none, pass --policy.default_task's text in their place)"
+            )
         ids, masks = zip(*(self._tokenize_one(t) for t in tasks), strict=True)
         return torch.tensor(ids, device=device), torch.tensor(masks, device=device, dtype=torch.bool)
 
@@ -210,10 +216,14 @@ def float_tensor(name: str, x) -> Tensor:
             "preprocessor (lerobot.policies.factory.make_pre_post_processors): it converts and batches them"
         )
     if not x.is_floating_point():
-        raise ValueError(
-            f"{name} has dtype {x.dtype}; SimVLA takes float tensors (images as floats in [0, 1]): convert "
-            "it, or go through the policy's preprocessor"
+        how = (
+            "images as float (B, 3, H, W) in [0, 1]; from uint8 (B, H, W, 3) frames that is "
+            "frames.permute(0, 3, 1, 2).float() / 255 (LeRobot's datasets and env observation processing "
+            "do it; the saved preprocessor does not)"
+            if x.dtype == torch.uint8
+            else "convert it to float32 (the saved preprocessor keeps the dtype it is given)"
         )
+        raise ValueError(f"{name} has dtype {x.dtype}; SimVLA takes float tensors: {how}")
     if not torch.isfinite(x).all():
         raise ValueError(f"{name} contains NaN or inf; check the sensor data / dataset frames")
     return x.float()

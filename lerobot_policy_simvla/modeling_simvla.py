@@ -46,9 +46,8 @@ PEFT_TARGET_MODULES = (
     r"|model\.head\.blocks\.\d+\.(attn|cross_attn)\.(qkv|q|kv|proj)"
 )
 PEFT_FULLY_TRAINED = ["action_encoder", "action_decoder", "context_proj"]
-add_to_model_card(
-    add_simvla_card_section
-)  # LeRobot main's free card function: SimVLA's section and base model
+# LeRobot main renders model cards with a free function: give it SimVLA's section and base model too.
+add_to_model_card(add_simvla_card_section)
 
 
 def head_from_config(config: SimVLAConfig, context_dim: int) -> ActionHead:
@@ -171,7 +170,7 @@ class SimVLAPolicy(PreTrainedPolicy):
         super().__init__(config)
         if dataset_meta is not None and config.action_layout is None:
             # None unless the dataset was merged by simvla-merge-keys
-            layouts = read_layouts(dataset_meta.features, dataset_meta.root) or {}
+            layouts = read_layouts(dataset_meta.features) or {}
             config.action_layout = [list(kd) for kd in layouts["action"]] if "action" in layouts else None
         config.validate_features()
         vlm_dir = vlm_dir or checkpoint_vlm_dir(config)

@@ -9,7 +9,7 @@ import torch
 from conftest import make_batch, make_config, render_card, run_cli, tiny_policy_flags, train_two_steps
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
-from lerobot_policy_simvla import SimVLAConfig, SimVLAPolicy
+from lerobot_policy_simvla import SimVLAPolicy
 
 
 def tiny_policy(vlm_dir, **overrides) -> SimVLAPolicy:
@@ -96,17 +96,10 @@ def test_rtc_refuses_select_action_and_cuda_graph(tiny_smolvlm):
 
 
 # --- one compile flag -----------------------------------------------------------------------------------
-def test_compile_model_is_the_flag_and_old_configs_with_compile_head_load(tiny_smolvlm, tmp_path):
-    policy = tiny_policy(tiny_smolvlm, compile_model=True)
-    assert policy.model.inference_velocity is not policy.model.head.velocity  # compiled
-    config = make_config(tiny_smolvlm)
-    config.save_pretrained(tmp_path)
-    saved = json.loads((tmp_path / "config.json").read_text())
-    saved["compile_head"] = True  # as configs were written before the rename
-    del saved["compile_model"]
-    (tmp_path / "config.json").write_text(json.dumps(saved))
-    loaded = SimVLAConfig.from_pretrained(tmp_path)
-    assert loaded.compile_model is True and loaded.compile_head is None
+def test_compile_model_is_the_flag(tiny_smolvlm):
+    compiled, plain = tiny_policy(tiny_smolvlm, compile_model=True), tiny_policy(tiny_smolvlm)
+    assert compiled.model.inference_velocity != compiled.model.head.velocity  # compiled
+    assert plain.model.inference_velocity == plain.model.head.velocity  # the bound method itself
 
 
 # --- cameras absent from an observation ----------------------------------------------------------------

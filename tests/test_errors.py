@@ -93,6 +93,23 @@ BATCH_CASES = {
         "batch size 1, state has 2",
     ),
     "task count": (lambda b: b | {"task": ["one task"] * 3}, ValueError, "3 task strings for a batch of 2"),
+    "a None task": (
+        lambda b: b | {"task": ["pick it up", None]},
+        ValueError,
+        r"task\[1\] is None, not a string",
+    ),
+    "uint8 HWC frame": (
+        lambda b: (
+            b
+            | {
+                "observation.images.image": (b["observation.images.image"] * 255)
+                .to(torch.uint8)
+                .permute(0, 2, 3, 1)
+            }
+        ),
+        ValueError,
+        r"torch.uint8; .*frames.permute\(0, 3, 1, 2\).float\(\) / 255",
+    ),
 }
 
 

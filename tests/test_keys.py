@@ -59,7 +59,7 @@ ACTION_ENTRY = [(k, GALAXEA_ACTION_SHAPES[k]) for k in GALAXEA_ACTION_KEYS]
 
 
 def layouts_of(root):
-    return read_layouts(json.loads((root / "meta/info.json").read_text())["features"], root)
+    return read_layouts(json.loads((root / "meta/info.json").read_text())["features"])
 
 
 def test_layout_names_round_trip_and_reject_other_names():
@@ -90,7 +90,6 @@ def test_layout_features_and_data(galaxea):
     layout = layouts_of(dst)
     assert layout == {"observation.state": STATE_ENTRY, "action": ACTION_ENTRY}
     assert layouts_of(src) is None
-    assert not (dst / "meta/simvla_key_layout.json").exists()  # the layout lives in the names only
 
     info = json.loads((dst / "meta/info.json").read_text())
     features = info["features"]

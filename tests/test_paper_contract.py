@@ -58,7 +58,6 @@ DEFAULTS = {
     # the fast paths are opt-in: the plain path is the reference the paper's numbers come from
     "inference_autocast_bf16": (False, "fp32 at serving, as the authors"),
     "compile_model": (False, "plain eager head"),
-    "compile_head": (None, "the old name of compile_model, kept so old configs load"),
     "empty_cameras": (0, "LeRobot's (SmolVLA, pi0): every camera present"),
     "rtc_config": (None, "plain receding horizon; lerobot-rollout --inference.type=rtc sets it"),
     "cuda_graph": (False, "plain eager head"),

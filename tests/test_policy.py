@@ -418,12 +418,11 @@ def test_the_heads_context_mask_hides_the_text_padding(policy):
 
 
 def test_a_merged_datasets_action_layout_is_recorded_from_its_features(tiny_smolvlm, tmp_path):
-    """lerobot-train passes dataset_meta: a merged dataset's layout (its feature names, or the legacy file
-    under its root) goes into the config, which split_action then uses; a layout already set wins."""
-    import json
+    """lerobot-train passes dataset_meta: a merged dataset's layout (its feature names) goes into the
+    config, which split_action then uses; a layout already set wins."""
     from types import SimpleNamespace
 
-    from lerobot_policy_simvla.action_layout import LEGACY_LAYOUT_FILE, entry_names
+    from lerobot_policy_simvla.action_layout import entry_names
 
     layout = [["action.left_arm", 3], ["action.gripper", 4]]
     merged = SimpleNamespace(features={"action": {"names": entry_names(layout)}}, root=tmp_path / "merged")
@@ -434,11 +433,6 @@ def test_a_merged_datasets_action_layout_is_recorded_from_its_features(tiny_smol
     assert given.config.action_layout == [["action", 7]]
     plain = SimpleNamespace(features={"action": {"names": [f"j{i}" for i in range(7)]}}, root=tmp_path / "p")
     assert SimVLAPolicy(make_config(tiny_smolvlm), dataset_meta=plain).config.action_layout is None
-    legacy_root = tmp_path / "legacy"
-    (legacy_root / LEGACY_LAYOUT_FILE).parent.mkdir(parents=True)
-    (legacy_root / LEGACY_LAYOUT_FILE).write_text(json.dumps({"action": layout}))
-    legacy = SimpleNamespace(features=plain.features, root=legacy_root)
-    assert SimVLAPolicy(make_config(tiny_smolvlm), dataset_meta=legacy).config.action_layout == layout
 
 
 def test_the_head_is_built_from_every_head_field_of_the_config(tiny_smolvlm):
@@ -471,3 +465,50 @@ def test_text_padding_does_not_change_the_predicted_actions(tiny_smolvlm):
     batch, noise = make_batch(), torch.randn(2, 10, 7)
     a, b = short.predict_action_chunk(batch, noise=noise), long.predict_action_chunk(batch, noise=noise)
     assert torch.allclose(a, b, atol=1e-5), (a - b).abs().max()
+
+
+# --- end-to-end values: the call sites of the flow-matching math -----------------------------------------
+def test_loss_equals_a_hand_computation_at_a_fixed_noise_and_time(tiny_smolvlm, monkeypatch):
+    """`SimVLA.loss` from the batch to the number, at a fixed ε and t: x_t = t·ε + (1 − t)·x, target ε − x,
+    MSE over the steps that are not padding. Pins the call site (which tensor is the noise, which the
+    actions), which the unit tests of flow_matching.py cannot."""
+    from lerobot_policy_simvla import flow_matching
+
+    policy = SimVLAPolicy(make_config(tiny_smolvlm, dtype="float32")).eval()  # dropout off
+    batch = make_batch()
+    batch["action_is_pad"][:, -3:] = True
+    inputs = policy.prepare_inputs(batch)
+    x, is_pad = policy.prepare_inputs.actions(batch, 2)
+    eps = torch.randn(x.shape, generator=torch.Generator().manual_seed(1))
+    t = torch.tensor([0.3, 0.8])
+    monkeypatch.setattr(torch, "randn_like", lambda like, **kw: eps.clone())
+    monkeypatch.setattr(flow_matching, "sample_time", lambda *a, **kw: t.clone())
+    with torch.no_grad():
+        loss = policy.model.loss(inputs, x, is_pad)
+        ctx = policy.model.encode(inputs)
+        x_t = t[:, None, None] * eps + (1 - t[:, None, None]) * x
+        err = (policy.model.head.velocity(ctx, x_t, t) - (eps - x)) ** 2
+    expected = err[~batch["action_is_pad"]].mean()
+    assert torch.allclose(loss, expected, rtol=1e-5, atol=1e-7), (loss, expected)
+    swapped = t[:, None, None] * x + (1 - t[:, None, None]) * eps  # the mutation this test exists for
+    with torch.no_grad():
+        wrong = ((policy.model.head.velocity(ctx, swapped, t) - (eps - x)) ** 2)[
+            ~batch["action_is_pad"]
+        ].mean()
+    assert not torch.allclose(wrong, expected, rtol=1e-3)
+
+
+def test_a_predicted_chunk_equals_a_hand_euler_integration(tiny_smolvlm):
+    """`predict_action_chunk` at a fixed noise: Euler from t = 1 to 0 in num_inference_steps equal steps,
+    x ← x − (1/N)·v_θ(x, o, t), with the VLM run once (§3.3)."""
+    steps = 4
+    policy = SimVLAPolicy(make_config(tiny_smolvlm, dtype="float32", num_inference_steps=steps)).eval()
+    batch = make_batch()
+    noise = torch.randn(2, 10, 7, generator=torch.Generator().manual_seed(2))
+    actions = policy.predict_action_chunk(batch, noise=noise)
+    with torch.no_grad():
+        ctx = policy.model.encode(policy.prepare_inputs(batch))
+        x = noise.clone()
+        for k in range(steps):
+            x = x - policy.model.head.velocity(ctx, x, torch.full((2,), 1 - k / steps)) / steps
+    assert torch.allclose(actions, x, atol=1e-5), (actions - x).abs().max()

@@ -23,14 +23,14 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ..action_layout import LEGACY_LAYOUT_FILE, Layout, entry_names
+from ..action_layout import Layout, entry_names
 
 STATE = "observation.state"
 ACTION = "action"
 FLOAT_DTYPES = ("float16", "float32", "float64")
 
 # Paths the merge writes itself; the rest is carried over unchanged.
-_REWRITTEN = ("data", "meta/info.json", "meta/stats.json", "meta/episodes", LEGACY_LAYOUT_FILE)
+_REWRITTEN = ("data", "meta/info.json", "meta/stats.json", "meta/episodes")
 # Media folders carried over as hard links (large; lerobot never writes into an existing video file).
 _LINKED = ("videos", "images")
 

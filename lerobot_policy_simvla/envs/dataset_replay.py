@@ -9,7 +9,7 @@ frame. lerobot-eval keeps only rewards and successes in `eval_info.json`, so:
   * the reward of step t is `-mse_t / T` (mse over all action dims, episode length T), so each
     episode's `sum_reward` is minus its action MSE, and `avg_sum_reward` minus the mean over
     episodes; there is no success criterion (`pc_success` stays 0);
-  * per-key MSE and L1 (keys from `meta/simvla_key_layout.json` when the dataset was merged by
+  * per-key MSE and L1 (keys from the merged feature names when the dataset was merged by
     `simvla-merge-keys`, else the single `action`) go to `replay_metrics.json` next to
     `eval_info.json` (or `--env.metrics_path`). Adding them to `eval_info.json` itself would need
     a patched lerobot: `eval_policy` rebuilds its per-episode records from rewards and successes
@@ -314,7 +314,7 @@ class DatasetReplayEnvConfig(EnvConfig):
         """One task per episode. Always synchronous: replay does no simulation, and every sub-env must
         report into the same in-process `ReplayReport`."""
         meta = self._meta()
-        layout = read_layouts(meta.features, meta.root) or {}
+        layout = read_layouts(meta.features) or {}
         action_dim = self.features[ACTION].shape[0]
         entry = layout.get(ACTION, [(ACTION, action_dim)])
         if sum(dim for _, dim in entry) != action_dim:

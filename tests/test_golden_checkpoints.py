@@ -1,6 +1,12 @@
-"""Checkpoints saved before the layout change (tests/fixtures/make_legacy_checkpoints.py, at commit 2af1acd)
-still load, with their old weight names mapped, and predict bit-identical actions for the same observation
-and noise. Later changes may re-pin these fixtures only with a reason written here."""
+"""Golden checkpoints: one tiny checkpoint per conditioning mode (tests/fixtures/golden_checkpoints/), saved
+in today's format, with the actions it predicts for a fixed observation and noise. Every later change must
+keep them bit-identical; re-pin a fixture only with the reason written here.
+
+History: made at commit 2af1acd (before the model moved into `SimVLAPolicy.model`), loaded since with the
+weight-name mapping of that time and its actions checked unchanged; converted to today's names by loading
+and re-saving (weights, config.json without the pre-release `compile_head`; processors and vlm/ unchanged)
+when the pre-release compatibility code was removed. expected_actions.safetensors was kept as it was.
+"""
 
 from pathlib import Path
 
@@ -9,34 +15,25 @@ import torch
 from safetensors.torch import load_file
 
 from lerobot_policy_simvla import SimVLAPolicy
-from lerobot_policy_simvla.checkpoint import upgrade_weight_names
 
-FIXTURES = Path(__file__).parent / "fixtures" / "legacy_checkpoints"
+FIXTURES = Path(__file__).parent / "fixtures" / "golden_checkpoints"
 VARIANTS = ["concat", "prefix_cache", "cross_attention", "adaln"]
 TASKS = ["pick up the black bowl", "put it on the plate"]  # conftest.make_batch(batch_size=2)'s tasks
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
-def test_legacy_checkpoint_predicts_the_same_actions(variant):
+def test_golden_checkpoint_predicts_the_same_actions(variant):
     from lerobot.policies.factory import make_pre_post_processors
 
     path = FIXTURES / variant
     expected = load_file(path / "expected_actions.safetensors")
-    policy = SimVLAPolicy.from_pretrained(path)  # strict: every old weight must land under its new name
-    assert int(policy.training_forward_passes) == 7  # the old `train_steps` buffer, renamed
+    policy = SimVLAPolicy.from_pretrained(path)  # strict: every weight must land
+    assert int(policy.training_forward_passes) == 7
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(path))
     obs = {k: v for k, v in expected.items() if k.startswith("observation.")} | {"task": TASKS}
     actions = policy.predict_action_chunk(pre(obs), noise=expected["noise"])
     assert torch.equal(actions, expected["actions"])
     assert torch.equal(post(actions), expected["unnormalized"])
-
-
-def test_old_weight_names_map_onto_the_new_ones_and_new_names_pass_unchanged():
-    old = load_file(FIXTURES / "concat" / "model.safetensors")
-    assert "train_steps" in old and any(k.startswith("head.") for k in old)
-    policy = SimVLAPolicy.from_pretrained(FIXTURES / "concat")
-    assert set(upgrade_weight_names(old)) == set(policy.state_dict())
-    assert set(upgrade_weight_names(policy.state_dict())) == set(policy.state_dict())
 
 
 def test_processors_rebuilt_from_the_config_equal_the_saved_ones(tmp_path):

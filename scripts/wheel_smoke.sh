@@ -31,7 +31,7 @@ cd "$WORK"  # outside the repository: nothing of the clone is importable from he
 export HF_HUB_OFFLINE=1 WANDB_MODE=disabled
 "$BIN/python" -c "import lerobot_policy_simvla, sys; assert '$REPO' not in lerobot_policy_simvla.__file__, lerobot_policy_simvla.__file__"
 "$BIN/simvla-tiny-vlm" vlm >/dev/null
-"$BIN/python" - <<'EOF'
+"$BIN/python" - >dataset.log 2>&1 <<'EOF' || { cat dataset.log; fail "writing the tiny dataset"; }
 import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 

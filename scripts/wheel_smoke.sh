@@ -17,14 +17,15 @@ rm -rf "$WORK/dist"
 ! grep -qi "deprecat" "$WORK/build.log" || { grep -i -A3 deprecat "$WORK/build.log"; fail "the build warns (above)"; }
 "$BUILD_PY" -m twine check --strict "$WORK"/dist/* || fail "twine check"
 WHEEL=$(ls "$WORK"/dist/lerobot_policy_simvla-*.whl)
-unzip -l "$WHEEL" | grep -q "lerobot_policy_simvla/presets/simvla_libero.json" || fail "the wheel lacks the presets"
+# (no `grep -q` after a pipe: under pipefail the writer's SIGPIPE would decide the result)
+unzip -Z1 "$WHEEL" | grep -x "lerobot_policy_simvla/presets/simvla_libero.json" >/dev/null || fail "the wheel lacks the presets"
 
 rm -rf "$WORK/venv"
 PY=$(bash -c 'for p in python3.12 "${PYENV_ROOT:-$HOME/.pyenv}"/versions/3.12*/bin/python; do "$p" -c "import sys; sys.exit(sys.version_info[:2] != (3, 12))" 2>/dev/null && { echo "$p"; exit 0; }; done; exit 1') \
   || fail "Python 3.12 not found"
 "$PY" -m venv "$WORK/venv"
 "$WORK/venv/bin/python" -m pip install -q "$WHEEL" >"$WORK/install.log" 2>&1 || { cat "$WORK/install.log"; fail "pip install"; }
-! grep -v "^WARNING: Location" "$WORK/install.log" | grep -q . || { cat "$WORK/install.log"; fail "the install printed the above"; }
+if grep -v "^WARNING: Location" "$WORK/install.log" | grep . >/dev/null; then cat "$WORK/install.log"; fail "the install printed the above"; fi
 BIN=$WORK/venv/bin
 
 cd "$WORK"  # outside the repository: nothing of the clone is importable from here

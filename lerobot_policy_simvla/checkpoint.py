@@ -108,6 +108,15 @@ def vlm_dir_of(path: Path) -> Path:
     return vlm_dir
 
 
+def checkpoint_vlm_dir(config: SimVLAConfig) -> Path | None:
+    """The vlm/ folder of the checkpoint a config was read from, for a policy built without from_pretrained
+    (LeRobot main's DCP resume, `make_policy(defer_weight_load=True)`): the architecture then comes from
+    the checkpoint, and its weights from the DCP shards, not from `vlm_model_name`."""
+    if config.pretrained_path is None or not (Path(config.pretrained_path) / VLM_SUBDIR).is_dir():
+        return None
+    return vlm_dir_of(Path(config.pretrained_path))
+
+
 def add_simvla_card_section(card, config: SimVLAConfig, dataset_repo_id):
     """LeRobot's card plus what a SimVLA user needs: the VLM as `base_model` (a hub id; a local folder is no
     base model) and a section on backbone, head, chunking and how to evaluate. From the config alone, as

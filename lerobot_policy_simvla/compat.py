@@ -41,8 +41,6 @@ def add_to_model_card(decorate) -> None:
     from lerobot.common import train_utils
 
     lerobot_card = train_utils.generate_model_card
-    if getattr(lerobot_card, "simvla_section", False):  # already wrapped (the plugin imported twice)
-        return
 
     @functools.wraps(lerobot_card)
     def generate_model_card(model_cfg, cfg=None, dataset_meta=None):
@@ -51,5 +49,4 @@ def add_to_model_card(decorate) -> None:
             decorate(card, model_cfg, cfg.dataset.repo_id if cfg is not None else None)
         return card
 
-    generate_model_card.simvla_section = True
     train_utils.generate_model_card = generate_model_card

@@ -23,8 +23,8 @@ from . import flow_matching as fm
 from .action_head import ActionHead, ObservationContext
 from .action_layout import read_layouts, split
 from .checkpoint import (
-    VLM_SUBDIR,
     add_simvla_card_section,
+    checkpoint_vlm_dir,
     load_config,
     load_weights,
     resolve_checkpoint_dir,
@@ -142,14 +142,6 @@ class SimVLA(nn.Module):
         )
 
 
-def checkpoint_vlm_dir(config: SimVLAConfig) -> Path | None:
-    """The vlm/ folder of the checkpoint a config was read from, when the policy is built without
-    from_pretrained (LeRobot main's DCP resume, `make_policy(defer_weight_load=True)`): the architecture
-    then comes from the checkpoint, and its weights from the DCP shards, not from `vlm_model_name`."""
-    vlm_dir = Path(config.pretrained_path) / VLM_SUBDIR if config.pretrained_path else None
-    return vlm_dir if vlm_dir is not None and vlm_dir.is_dir() else None
-
-
 def fsdp_wrap_units(model: SimVLA) -> list[str]:
     """FSDP2 wrap units (class names) of this model: the backbone's transformer layers that it really
     contains (accelerate refuses a name the model lacks) and the action head's blocks."""
@@ -236,7 +228,7 @@ class SimVLAPolicy(PreTrainedPolicy):
                 with self._step_rng():
                     loss = self.model.loss(inputs, actions, is_pad, reduction)
                 self.training_forward_passes += 1
-        return loss.float(), ({"loss": loss.item()} if reduction == "mean" else {})
+        return loss, ({"loss": loss.item()} if reduction == "mean" else {})
 
     def predict_action_chunk(
         self,

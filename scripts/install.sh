@@ -10,17 +10,11 @@ EXTRAS=${1:-libero,deploy,simpler,test}
 VENV=${VENV:-.venv}
 PIP=("$VENV/bin/python" -m pip install -q)
 
-find_python312() {
-  local py
-  for py in python3.12 /usr/bin/python3.12 "${PYENV_ROOT:-$HOME/.pyenv}"/versions/3.12*/bin/python; do
-    if "$py" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 12))' 2>/dev/null; then echo "$py"; return 0; fi
-  done
-  return 1
-}
+source scripts/find_python312.sh
 quiet_pip() { grep -v "^WARNING: Location" || true; }  # this machine's pip config names absent local indexes
 
 if [ ! -x "$VENV/bin/python" ]; then
-  PY=$(find_python312) || { echo "error: Python 3.12 not found (LeRobot requires it). Install it, e.g. 'pyenv install 3.12' or your OS package python3.12, then rerun." >&2; exit 1; }
+  PY=$(find_python312) || exit 1
   echo "creating $VENV with $PY"
   "$PY" -m venv "$VENV"
 fi

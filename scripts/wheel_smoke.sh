@@ -21,8 +21,8 @@ WHEEL=$(ls "$WORK"/dist/lerobot_policy_simvla-*.whl)
 unzip -Z1 "$WHEEL" | grep -x "lerobot_policy_simvla/presets/simvla_libero.json" >/dev/null || fail "the wheel lacks the presets"
 
 rm -rf "$WORK/venv"
-PY=$(bash -c 'for p in python3.12 "${PYENV_ROOT:-$HOME/.pyenv}"/versions/3.12*/bin/python; do "$p" -c "import sys; sys.exit(sys.version_info[:2] != (3, 12))" 2>/dev/null && { echo "$p"; exit 0; }; done; exit 1') \
-  || fail "Python 3.12 not found"
+source scripts/find_python312.sh
+PY=$(find_python312) || exit 1
 "$PY" -m venv "$WORK/venv"
 "$WORK/venv/bin/python" -m pip install -q "$WHEEL" >"$WORK/install.log" 2>&1 || { cat "$WORK/install.log"; fail "pip install"; }
 if grep -v "^WARNING: Location" "$WORK/install.log" | grep . >/dev/null; then cat "$WORK/install.log"; fail "the install printed the above"; fi

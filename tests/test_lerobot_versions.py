@@ -358,7 +358,9 @@ def test_gradient_accumulation_counts_micro_batches_as_forward_passes(tiny_datas
 
 @only_main
 def test_ema_checkpoint_has_its_vlm_and_loads(tiny_dataset, tiny_smolvlm, tmp_path):
-    pytest.importorskip("diffusers", reason="--ema.enable needs the [ema] extra (diffusers)")
+    import importlib.util
+
+    assert importlib.util.find_spec("diffusers"), "--ema.enable needs the [ema] extra: pip install '.[ema]'"
     train_two_steps(
         tmp_path / "run",
         "--policy.type=simvla",

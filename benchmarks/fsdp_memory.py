@@ -14,31 +14,20 @@ AdamW moments (counted from the tensors) and its peak RSS.
 import functools
 import json
 import os
-import resource
 import socket
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
+import common
 import torch
 
-STATE_BYTES = {
-    "weights": 4,
-    "grads": 4,
-    "adam_moments": 8,
-}  # fp32 master weights, grads, exp_avg + exp_avg_sq
-
-
-def _rss_gb() -> float:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**30
+STATE_BYTES = {"weights": 4, "grads": 4, "adam_moments": 8}  # fp32 weights, grads, exp_avg + exp_avg_sq
 
 
 def worker(spec: dict) -> None:
     """One rank: build, shard, two training steps, write this rank's measurements to spec["out"]."""
-    import bench
     from torch.distributed.fsdp import FullyShardedDataParallel as FSDP  # noqa: N817 (its usual name)
     from torch.distributed.fsdp.wrap import transformer_auto_wrap_policy
     from transformers.models.idefics3.modeling_idefics3 import Idefics3EncoderLayer
@@ -49,23 +38,14 @@ def worker(spec: dict) -> None:
     rank, world = spec["rank"], spec["world_size"]
     res = {"rank": rank, "world_size": world, "phase": "build"}
     out = Path(spec["out"])
-
-    def watch():  # stop ourselves before the kernel's OOM killer picks a neighbour's process
-        while True:
-            if _rss_gb() > spec["mem_cap_gb"]:
-                out.write_text(json.dumps(res | {"status": "OOM", "detail": f"during {res['phase']}"}))
-                os._exit(3)
-            time.sleep(0.05)
-
-    threading.Thread(target=watch, daemon=True).start()
+    common.watch_rss(spec["mem_cap_gb"], res, out)
     torch.distributed.init_process_group("gloo", rank=rank, world_size=world)
     torch.manual_seed(0)
     options = ("checkpointing",) if spec["checkpointing"] else ()
-    policy, pre = bench.build_policy(
-        bench.PAPER_DEFAULT, "cpu", {k: Path(v) for k, v in spec["assets"].items()}, options
-    )
+    assets = {k: Path(v) for k, v in spec["assets"].items()}
+    policy, pre = common.build_policy(common.PAPER_DEFAULT, "cpu", assets, options)
     res["params_total"] = sum(p.numel() for p in policy.parameters())
-    res["rss_after_build_gb"] = _rss_gb()
+    res["rss_after_build_gb"] = common.rss_gb()
     policy.train()
     model = policy
     if world > 1:
@@ -75,7 +55,7 @@ def worker(spec: dict) -> None:
         res["fsdp_units"] = len(FSDP.fsdp_modules(model))
     preset = policy.config.get_optimizer_preset()
     optimizer = preset.build(policy.get_optim_params())
-    batch = pre(bench.raw_observation(spec["batch"], chunk=policy.config.chunk_size, seed=rank))
+    batch = pre(common.raw_observation(spec["batch"], chunk=policy.config.chunk_size, seed=rank))
 
     def step():
         optimizer.zero_grad(set_to_none=False)
@@ -100,7 +80,7 @@ def worker(spec: dict) -> None:
     local = sum(s.numel() for s in moments) // 2  # one exp_avg per trained element of this rank's shard
     res["local_params"] = local
     res["state_gb"] = {k: local * b / 2**30 for k, b in STATE_BYTES.items()}
-    res["peak_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
+    res["peak_gb"] = common.peak_rss_gb()
     res.update(status="ok", phase="done")
     out.write_text(json.dumps(res))
     torch.distributed.destroy_process_group()
@@ -135,7 +115,6 @@ def run(
                 "MASTER_ADDR": "127.0.0.1",
                 "MASTER_PORT": str(port),
                 "OMP_NUM_THREADS": str(max(1, (os.cpu_count() or 1) // world)),
-                "OMP_WAIT_POLICY": "PASSIVE",
             }
             cmd = [sys.executable, __file__, json.dumps(spec)]
             procs.append(
@@ -159,8 +138,11 @@ def run(
     return results
 
 
-def table(results: dict) -> str:
+def report(results: dict, info: dict, batch: int, world_size: int, checkpointing: bool) -> str:
     lines = [
+        f"\n{common.PAPER_DEFAULT} training step, batch {batch} per process, bf16 autocast, AdamW preset"
+        f"{', gradient checkpointing' if checkpointing else ''}; 1 process, then {world_size} "
+        f"under FSDP FULL_SHARD (gloo); {info['cpu']}, torch {info['torch']}\n",
         "| processes | rank | weights shard GiB | grads GiB | AdamW moments GiB | state GiB | peak RSS GiB "
         "| RSS after build GiB | step s |",
         "|---|---|---|---|---|---|---|---|---|",
@@ -181,5 +163,4 @@ def table(results: dict) -> str:
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, str(Path(__file__).parent))
     worker(json.loads(sys.argv[1]))

@@ -3,7 +3,7 @@
     python benchmarks/bench.py --rollout [--fps 10] [--duration 40]
 
 Each policy is saved as a checkpoint (random weights, real size, LeRobot defaults otherwise) whose features
-are the fake robot's (tests/plugins/lerobot_robot_simvla_fake: two cameras, 7 joints + gripper). Then the
+are the fake robot's (lerobot_robot_simvla_fake, beside this file: two cameras, 7 joints + gripper). Then the
 real console script runs it with sync inference and with Real-Time Chunking, one process per run. The robot
 logs the time of every action it receives; from that log come the actions delivered per second and the time
 between consecutive actions (mean, p95, max). Model loading happens before the control loop starts and is
@@ -18,15 +18,17 @@ import subprocess
 import sys
 from pathlib import Path
 
+import common
+import lerobot_robot_simvla_fake as fake
 import torch
 
-REPO = Path(__file__).resolve().parent.parent
-PLUGINS = REPO / "tests" / "plugins"
+# the fake robot's folder on PYTHONPATH: lerobot-rollout finds the plugin by the dist-info there
+PLUGIN_PATH = Path(fake.__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 # row → (checkpoint, extra lerobot-rollout flags): the defaults, and SimVLA with its bf16 inference switch
 RUNS = {
     "SimVLA-L": ("simvla", ()),
-    "SimVLA-L bf16": ("simvla", ("--policy.inference_autocast_bf16=true",)),
+    "SimVLA-L bf16": ("simvla", ("--policy.inference_bf16=true",)),
     "SmolVLA": ("smolvla", ()),
 }
 MODES = {
@@ -37,14 +39,6 @@ MODES = {
 }
 
 
-def fake_robot_features():
-    """Policy features that lerobot-rollout derives from the fake robot."""
-    sys.path.insert(0, str(PLUGINS))
-    from lerobot_robot_simvla_fake import SimVLAFakeRobot, SimVLAFakeRobotConfig, policy_features
-
-    return policy_features(SimVLAFakeRobot(SimVLAFakeRobotConfig()))
-
-
 def save_checkpoints(assets: dict[str, Path], root: Path) -> dict[str, Path]:
     """SimVLA-L (the config's defaults) and SmolVLA (its defaults) with the fake robot's features."""
     from lerobot.policies.factory import make_pre_post_processors
@@ -53,13 +47,13 @@ def save_checkpoints(assets: dict[str, Path], root: Path) -> dict[str, Path]:
 
     from lerobot_policy_simvla import SimVLAConfig, SimVLAPolicy
 
-    inputs, outputs = fake_robot_features()
+    inputs, outputs = fake.policy_features(fake.SimVLAFakeRobot(fake.SimVLAFakeRobotConfig()))
     dims = {"observation.state": inputs["observation.state"].shape[0], "action": outputs["action"].shape[0]}
     stats = {k: {"mean": torch.zeros(d), "std": torch.ones(d)} for k, d in dims.items()}
-    common = dict(device="cpu", input_features=inputs, output_features=outputs)
+    kw = dict(device="cpu", input_features=inputs, output_features=outputs)
     configs = {
-        "simvla": (SimVLAConfig(vlm_model_name=str(assets["simvla_vlm"]), load_vlm_weights=False, **common)),
-        "smolvla": SmolVLAConfig(vlm_model_name=str(assets["smolvla_vlm"]), load_vlm_weights=False, **common),
+        "simvla": SimVLAConfig(vlm_model_name=str(assets["simvla_vlm"]), load_vlm_weights=False, **kw),
+        "smolvla": SmolVLAConfig(vlm_model_name=str(assets["smolvla_vlm"]), load_vlm_weights=False, **kw),
     }
     paths = {}
     for name, cfg in configs.items():
@@ -76,7 +70,7 @@ def rollout(checkpoint: Path, flags, fps: int, duration: float, workdir: Path) -
     """One real lerobot-rollout process; the robot's action log → delivered rate and gaps."""
     workdir.mkdir(parents=True, exist_ok=True)
     actions = workdir / "actions.jsonl"
-    pythonpath = os.pathsep.join(p for p in (str(PLUGINS), os.environ.get("PYTHONPATH")) if p)
+    pythonpath = os.pathsep.join(p for p in (str(PLUGIN_PATH), os.environ.get("PYTHONPATH")) if p)
     proc = subprocess.run(
         [
             str(BIN / "lerobot-rollout"),
@@ -85,7 +79,7 @@ def rollout(checkpoint: Path, flags, fps: int, duration: float, workdir: Path) -
             f"--robot.action_log={actions}",
             f"--robot.calibration_dir={workdir / 'calibration'}",
             f"--policy.path={checkpoint}",
-            "--task=put the black bowl on the plate",
+            f"--task={common.TASK}",
             f"--fps={fps}",
             f"--duration={duration}",
             "--play_sounds=false",
@@ -118,8 +112,11 @@ def rollout(checkpoint: Path, flags, fps: int, duration: float, workdir: Path) -
     return row
 
 
-def table(results: dict, fps: int) -> str:
+def report(results: dict, info: dict, fps: int, duration: float) -> str:
     lines = [
+        f"\nlerobot-rollout on the fake robot at {fps} fps for {duration:.0f} s per run, random weights at "
+        f"real size, {info['cpu']}, {info['cores']} cores, torch {info['torch']}; load avg start "
+        f"{info['load_avg_start'][0]:.1f}, end {info['load_avg_end'][0]:.1f}\n",
         "| policy | mode | actions/s (of "
         f"{fps}) | between actions: mean / p95 / max ms | actions delivered | RTC errors | exit |",
         "|---|---|---|---|---|---|---|",

@@ -6,7 +6,7 @@ Three ways to inject the condition (Table 6, "Condition injection"):
   cross_attention  action tokens self-attend, then cross-attend to projected Z_t;
   adaln            DiT blocks modulated by time + pooled Z_t + proprio (zero-init kept, unlike the authors').
 
-`encode_context` does everything that depends only on the observation, once per chunk;
+`observe` does everything that depends only on the observation, once per chunk;
 `velocity` is what each Euler step calls.
 """
 
@@ -29,7 +29,7 @@ def time_embedding(t: torch.Tensor, dim: int, max_period: float = 100.0) -> torc
 
 class Attention(nn.Module):
     """Multi-head attention on SDPA. Queries from x; keys/values from x, or from `context` (cross-attention),
-    extended with `context_kv` when given (the cached context stream of the prefix-cache variant)."""
+    extended with `prefix_kv` when given (the context stream's keys/values of the prefix cache)."""
 
     def __init__(self, dim: int, num_heads: int, dropout: float, cross: bool = False):
         super().__init__()
@@ -55,14 +55,14 @@ class Attention(nn.Module):
         )
         return self.proj(out.transpose(1, 2).flatten(2))
 
-    def forward(self, x, key_mask=None, context=None, context_kv=None):
+    def forward(self, x, key_mask=None, context=None, prefix_kv=None):
         if self.cross:
             q = self._heads(self.q(x), 1)[0]
             k, v = self._heads(self.kv(context), 2)
         else:
             q, k, v = self.self_qkv(x)
-        if context_kv is not None:
-            k, v = torch.cat([k, context_kv[0]], dim=2), torch.cat([v, context_kv[1]], dim=2)
+        if prefix_kv is not None:
+            k, v = torch.cat([k, prefix_kv[0]], dim=2), torch.cat([v, prefix_kv[1]], dim=2)
         return self.attend(q, k, v, key_mask)
 
 
@@ -89,17 +89,19 @@ class Block(nn.Module):
                 Attention(dim, num_heads, dropout, cross=True),
             )
 
-    def forward(self, x, key_mask=None, context_kv=None, context=None, context_mask=None):
-        x = x + self.attn(self.norm1(x), key_mask=key_mask, context_kv=context_kv)
+    def forward(self, x, key_mask=None, prefix_kv=None, context=None, context_mask=None):
+        x = x + self.attn(self.norm1(x), key_mask=key_mask, prefix_kv=prefix_kv)
         if context is not None:
             x = x + self.cross_attn(self.norm_cross(x), key_mask=context_mask, context=context)
         return x + self.mlp(self.norm2(x))
 
-    def forward_keeping_kv(self, x, key_mask=None):
-        """Self-attention-only forward that also returns this layer's (k, v): the prefix cache keeps them."""
+    def prefix_forward(self, x, key_mask=None):
+        """The context stream's forward when it never sees the actions; also returns this layer's (k, v),
+        which the prefix cache keeps for every Euler step (as tensors of their own: views of one qkv
+        output would alias each other inside the compiled velocity region)."""
         q, k, v = self.attn.self_qkv(self.norm1(x))
         x = x + self.attn.attend(q, k, v, key_mask)
-        return x + self.mlp(self.norm2(x)), (k, v)
+        return x + self.mlp(self.norm2(x)), (k.contiguous(), v.contiguous())
 
 
 class AdaLNBlock(nn.Module):
@@ -125,12 +127,10 @@ class ObservationContext:
     """What the head needs from one observation, computed once per chunk and reused by every Euler step."""
 
     tokens: torch.Tensor | None  # projected Z_t (B, L, hidden) (+ position embedding in concat mode)
-    # True = attend, over the keys the action queries see: (B, L) context tokens (cross_attention) or
-    # (B, H + L) [actions | context] (concat); None = attend to everything
-    mask: torch.Tensor | None
+    token_mask: torch.Tensor | None  # (B, L) True = a real context token; None = every token is real
     state: torch.Tensor  # normalised proprio (B, d_s)
     cond: torch.Tensor | None = None  # adaln: pooled-context + proprio part of the condition (B, hidden)
-    layer_kv: list | None = None  # prefix cache: per-layer (k, v) of the context stream
+    prefix_kv: list | None = None  # prefix cache: per-layer (k, v) of the context stream
 
 
 class ActionHead(nn.Module):
@@ -153,8 +153,8 @@ class ActionHead(nn.Module):
     ):
         super().__init__()
         self.conditioning, self.chunk_size, self.time_dim = conditioning, chunk_size, time_dim
-        # False (concat only): the context stream never sees the actions, so it runs through the blocks once
-        # per chunk and each Euler step reuses its per-layer keys/values (the "prefix cache" variant).
+        # False (concat only), the prefix cache: the context stream never sees the actions, so it runs through
+        # the blocks once per chunk and each Euler step reuses its per-layer keys/values.
         self.context_attends_actions, self.max_len = context_attends_actions, max_len
         adaln = conditioning == "adaln"
         token_in = action_dim if adaln else action_dim + state_dim + time_dim
@@ -197,10 +197,8 @@ class ActionHead(nn.Module):
                 nn.init.zeros_(m.weight)
                 nn.init.zeros_(m.bias)
 
-    def encode_context(
-        self, z: torch.Tensor, z_mask: torch.Tensor | None, state: torch.Tensor
-    ) -> ObservationContext:
-        """Project Z_t (B, L, context_dim) once; z_mask (B, L) True for real tokens, or None."""
+    def observe(self, z, z_mask, state) -> ObservationContext:
+        """Project Z_t (B, L, context_dim) once per chunk; z_mask (B, L) True for real tokens, or None."""
         tokens = self.context_proj(z)  # (B, L, hidden)
         if self.conditioning == "adaln":
             w = (
@@ -218,17 +216,13 @@ class ActionHead(nn.Module):
                 f"action head sequence of {n} tokens (chunk {self.chunk_size} + {tokens.shape[1]} VLM "
                 f"tokens) exceeds max_len {self.max_len}: use fewer/smaller views or raise head_max_len"
             )
-        # context positions follow the H action positions
-        tokens = tokens + self.pos_emb[:, self.chunk_size : n]
-        key_mask = (
-            None if z_mask is None else torch.cat([z_mask.new_ones(z.shape[0], self.chunk_size), z_mask], 1)
-        )
-        ctx = ObservationContext(tokens, key_mask, state)  # key_mask (B, H + L)
-        if not self.context_attends_actions:  # run the context stream through the blocks once, keep (k, v)
-            ctx.layer_kv, h = [], tokens
+        tokens = tokens + self.pos_emb[:, self.chunk_size : n]  # context positions follow the H actions
+        ctx = ObservationContext(tokens, z_mask, state)
+        if not self.context_attends_actions:  # the prefix cache: the context stream once, keep its (k, v)
+            ctx.prefix_kv, h = [], tokens
             for blk in self.blocks:
-                h, kv = self._call_block(blk.forward_keeping_kv, h, key_mask=z_mask)
-                ctx.layer_kv.append(kv)
+                h, kv = self._call_block(blk.prefix_forward, h, key_mask=z_mask)
+                ctx.prefix_kv.append(kv)
         return ctx
 
     def velocity(self, ctx: ObservationContext, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -249,13 +243,17 @@ class ActionHead(nn.Module):
         x = self.action_encoder(per_token) + self.pos_emb[:, :h]  # (B, H, hidden)
         if self.conditioning == "cross_attention":
             for blk in self.blocks:
-                x = self._call_block(blk, x, context=ctx.tokens, context_mask=ctx.mask)
-        elif not self.context_attends_actions:
-            for blk, kv in zip(self.blocks, ctx.layer_kv, strict=True):
-                x = self._call_block(blk, x, key_mask=ctx.mask, context_kv=kv)
+                x = self._call_block(blk, x, context=ctx.tokens, context_mask=ctx.token_mask)
+            return self.action_decoder(self.norm(x))
+        # concat: the action queries see [actions | context]; the actions are never masked
+        mask = ctx.token_mask
+        key_mask = None if mask is None else torch.cat([mask.new_ones(b, h), mask], dim=1)  # (B, H + L)
+        if not self.context_attends_actions:
+            for blk, kv in zip(self.blocks, ctx.prefix_kv, strict=True):
+                x = self._call_block(blk, x, key_mask=key_mask, prefix_kv=kv)
         else:
             x = torch.cat([x, ctx.tokens], dim=1)  # (B, H + L, hidden)
             for blk in self.blocks:
-                x = self._call_block(blk, x, key_mask=ctx.mask)
+                x = self._call_block(blk, x, key_mask=key_mask)
             x = x[:, :h]
         return self.action_decoder(self.norm(x))  # (B, H, d_a)

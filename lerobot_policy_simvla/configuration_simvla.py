@@ -94,8 +94,8 @@ class SimVLAConfig(PreTrainedConfig):
     head_time_dim: int = 32  # authors: 32-d sinusoid
     head_max_len: int = 512  # authors: learned position embedding [1, 512, hidden]
     conditioning: str = "concat"  # T6: concat (default) | cross_attention | adaln
-    # False = context tokens do not attend to action tokens, so their keys/values are computed once per
-    # chunk (~6x fewer head FLOPs). Changes the model: not the paper's, off by default.
+    # False = the "prefix cache": context tokens do not attend to action tokens, so their per-layer keys and
+    # values are computed once per chunk (~6x fewer head FLOPs). Changes the model: not the paper's.
     context_attends_actions: bool = True
 
     # --- flow matching (§3.1) ------------------------------------------------------------------------
@@ -121,8 +121,10 @@ class SimVLAConfig(PreTrainedConfig):
     dtype: str = "bfloat16"  # T7: bf16 mixed precision in training (autocast in the policy's forward)
 
     # --- speed / memory (same math) ------------------------------------------------------------------
-    inference_autocast_bf16: bool = False  # bf16 inference: weights cast once, at the first chunk
-    compile_model: bool = False  # torch.compile VLM encode, head velocity (rollout --use_torch_compile)
+    # bf16 inference: the weights are cast once, when the policy is built or loaded; it then neither trains
+    # nor saves (the fp32 weights are gone). Matmul inputs (noise, state, time embedding) run under autocast.
+    inference_bf16: bool = False
+    compile_model: bool = False  # torch.compile views → actions in one graph (rollout --use_torch_compile)
     cuda_graph: bool = False  # CUDA only: each Euler step replays the head's velocity from a CUDA graph
     gradient_checkpointing: bool = False  # recompute VLM and head activations in backward: less memory
     optimizer_fused: bool = False  # torch's fused AdamW kernel: same update, ~3x faster optimizer step
@@ -226,32 +228,27 @@ class SimVLAConfig(PreTrainedConfig):
             )
 
     # --- features ------------------------------------------------------------------------------------
+    # Camera sets: LeRobot's `image_features` (every camera input feature), `cameras` (those the policy
+    # reads, in VLM order), `empty_camera_keys` (always-blank placeholders), `views` (the VLM's view slots).
     @property
     def empty_camera_keys(self) -> list[str]:
         return [f"{EMPTY_CAMERA_PREFIX}{i}" for i in range(self.empty_cameras)]
 
     @property
-    def visual_features(self) -> list[str]:
-        """The dataset's/env's camera features, without the empty-camera placeholders."""
-        return [
-            k
-            for k, ft in self.input_features.items()
-            if ft.type is FeatureType.VISUAL and k not in self.empty_camera_keys
-        ]
-
-    @property
-    def real_cameras(self) -> list[str]:
-        """The cameras an observation provides, in the order the VLM sees them."""
-        return list(self.camera_keys) if self.camera_keys is not None else self.visual_features
-
-    @property
     def cameras(self) -> list[str]:
-        """Every view slot of the VLM: the real cameras, then the empty-camera placeholders."""
-        return self.real_cameras + self.empty_camera_keys
+        """The cameras an observation provides, in the order the VLM sees them."""
+        if self.camera_keys is not None:
+            return list(self.camera_keys)
+        return [k for k in self.image_features if k not in self.empty_camera_keys]
+
+    @property
+    def views(self) -> list[str]:
+        """Every view slot of the VLM: the cameras, then the empty-camera placeholders."""
+        return self.cameras + self.empty_camera_keys
 
     def validate_features(self) -> None:
         """Called by the policy: fail early, naming what is missing and how to fix it."""
-        visual = self.visual_features
+        visual = [k for k in self.image_features if k not in self.empty_camera_keys]
         if not visual:
             raise ValueError(
                 "SimVLA needs at least one camera (a VISUAL input feature); the dataset/env has none"
@@ -260,7 +257,7 @@ class SimVLAConfig(PreTrainedConfig):
             self.input_features[key] = PolicyFeature(
                 type=FeatureType.VISUAL, shape=self.input_features[visual[0]].shape
             )
-        for cam in self.real_cameras:
+        for cam in self.cameras:
             if cam not in visual:
                 raise ValueError(
                     f"camera_keys lists {cam!r}, which is not a camera input feature; available: "

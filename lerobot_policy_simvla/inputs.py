@@ -1,9 +1,11 @@
-"""Model inputs from a LeRobot batch: every check a batch must pass, then image and text preparation.
+"""Model inputs from a LeRobot batch: every check a batch must pass, then the views and the text.
 
 The processors hand the policy normalised state/action and float images in [0, 1] at any size. Resizing,
-image normalisation and tokenisation happen here, inside the policy, so train and eval share one code
-path, and the tokenizer travels in the checkpoint (vlm/) instead of being fetched from the base VLM.
-A bad batch fails here with a message that names the key and the fix, before any compute.
+image normalisation and tokenisation happen inside the policy, so train and eval share one code path, and
+the tokenizer travels in the checkpoint (vlm/) instead of being fetched from the base VLM. A bad batch fails
+here with a message that names the key and the fix, before any compute. What a batch *is* (keys, shapes,
+dtypes) is checked on the host for free; what its values are (NaN, the pixel range) is computed on the
+device and read back once per batch (`check_values`), so a GPU stalls once per chunk, not once per check.
 """
 
 import logging
@@ -12,7 +14,6 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn.functional as F
-from lerobot.configs import FeatureType
 from PIL import Image
 from torch import Tensor
 
@@ -24,8 +25,8 @@ PIXEL_TOLERANCE = 1e-3  # resampling may overshoot [0, 1] by rounding; 0-255 pix
 
 @dataclass
 class ModelInputs:
-    images: Tensor  # (B, V, 3, S, S): resized to image_size, normalised with image_mean / image_std
-    image_mask: Tensor  # (B, V) True = a real view
+    views: tuple[Tensor | None, ...]  # per view slot (config.views): (B, 3, H, W) in [0, 1]; None = blank
+    image_mask: Tensor | None  # (B, V) True = a real view; None = every view is real
     input_ids: Tensor  # (B, L) instruction tokens, padded to L = tokenizer_max_length
     text_mask: Tensor | None  # (B, L) True = a real token; None = pads attended too (mask_padding=False)
     state: Tensor  # (B, d_s) normalised proprio
@@ -38,17 +39,24 @@ class InputPreparer:
 
     def __call__(self, batch: dict) -> ModelInputs:
         state = self._state(batch)
-        images, image_mask = self._images(batch, state.shape[0])
-        input_ids, text_mask = self._tokenize(batch.get("task"), state.shape[0], state.device)
-        return ModelInputs(
-            images, image_mask, input_ids, text_mask if self.config.mask_padding else None, state
-        )
+        b, c = state.shape[0], self.config
+        self._check_cameras(batch)
+        given = {key: self._view(key, batch[key], b) for key in c.views if key in batch}
+        check_values({c.state_key: state}, given)
+        if c.authors_resize_via is not None:
+            given = {k: authors_pixel_path(v, c.authors_resize_via, c.image_size) for k, v in given.items()}
+        views = [given.get(key) for key in c.views]  # None: a blank slot
+        real = [v is not None for v in views]
+        image_mask = None if all(real) else torch.tensor(real, device=state.device).expand(b, -1)
+        input_ids, text_mask = self._tokenize(batch.get("task"), b, state.device)
+        return ModelInputs(tuple(views), image_mask, input_ids, text_mask if c.mask_padding else None, state)
 
     def actions(self, batch: dict, batch_size: int) -> tuple[Tensor, Tensor | None]:
         """The training target: normalised action chunk (B, H, d_a) and its padding mask (B, H) or None."""
         if "action" not in batch:
             raise KeyError(f"batch has no 'action' (the training target); keys: {sorted(batch)}")
         actions = float_tensor("action", batch["action"])
+        check_values({"action": actions}, {})
         expected = (batch_size, self.config.chunk_size, self.config.action_dim)
         if tuple(actions.shape) != expected:
             raise ValueError(
@@ -76,69 +84,37 @@ class InputPreparer:
             )
         return state
 
-    def _images(self, batch: dict, batch_size: int) -> tuple[Tensor, Tensor]:
-        """(B, V, 3, S, S) normalised views and their mask (B, V): False for a blank (absent) view."""
-        known = {k for k, ft in self.config.input_features.items() if ft.type is FeatureType.VISUAL}
-        unknown = sorted(
-            k
-            for k in batch
-            if k.startswith("observation.image") and not k.endswith("_is_pad") and k not in known
-        )
+    def _check_cameras(self, batch: dict) -> None:
+        """Every camera key of the batch is one the policy knows, and enough of its cameras are present."""
+        known = self.config.image_features  # every camera input feature, used by the policy or not
+        cameras_given = [k for k in batch if k.startswith("observation.image") and not k.endswith("_is_pad")]
+        unknown = sorted(k for k in cameras_given if k not in known)
         if unknown:
             raise KeyError(
                 f"unknown camera(s) {unknown}: this policy was trained with {sorted(known)}. Map names "
                 'with --rename_map=\'{"<env key>": "<policy key>"}\' or drop the extra camera'
             )
-        size, views, present = self.config.image_size, [], []
-        real = self.config.real_cameras
-        absent = [c for c in real if c not in batch]
-        if len(absent) > self.config.empty_cameras or len(absent) == len(real):
+        cameras = self.config.cameras
+        absent = [c for c in cameras if c not in batch]
+        if len(absent) > self.config.empty_cameras or len(absent) == len(cameras):
             given = sorted(k for k in batch if k.startswith("observation.image"))
             allow = (
                 "at least one camera must be present"
-                if len(absent) == len(real)
+                if len(absent) == len(cameras)
                 else f"or train with --policy.empty_cameras={len(absent)} to let that many views be absent"
             )
             raise KeyError(
                 f"camera(s) {absent} expected by the policy are missing from the observation (cameras "
                 f'present: {given}). Map names with --rename_map=\'{{"<env key>": "{absent[0]}"}}\', {allow}'
             )
-        for cam in self.config.cameras:
-            if cam not in batch:  # a placeholder or an allowed absent view: blank, masked out below
-                views.append(None)
-                present.append(False)
-                continue
-            img = float_tensor(cam, batch[cam])
-            if img.dim() != 4 or img.shape[1] != 3:
-                raise ValueError(
-                    f"{cam} must be a float (B, 3, H, W) image in [0, 1], got {tuple(img.shape)}"
-                )
-            if img.shape[0] != batch_size:
-                raise ValueError(f"{cam} has batch size {img.shape[0]}, state has {batch_size}")
-            lo, hi = img.aminmax()
-            if lo < -PIXEL_TOLERANCE or hi > 1 + PIXEL_TOLERANCE:
-                raise ValueError(
-                    f"{cam} has values in [{lo:.3g}, {hi:.3g}], expected [0, 1]: divide 0-255 pixels by 255; "
-                    "normalisation happens inside the policy (LeRobot's processors deliver [0, 1])"
-                )
-            if self.config.authors_resize_via is not None:
-                img = authors_pixel_path(img, self.config.authors_resize_via, size)
-            elif img.shape[-2:] != (size, size):
-                img = F.interpolate(
-                    img,
-                    size=(size, size),
-                    mode=self.config.resize_interpolation,
-                    antialias=True,
-                    align_corners=False,
-                )
-            views.append(img)
-            present.append(True)
-        shown = next(v for v in views if v is not None)
-        images = torch.stack([shown.new_zeros(shown.shape) if v is None else v for v in views], dim=1)
-        mean = torch.tensor(self.config.image_mean, device=images.device).view(1, 1, 3, 1, 1)
-        std = torch.tensor(self.config.image_std, device=images.device).view(1, 1, 3, 1, 1)
-        image_mask = torch.tensor(present, device=images.device).expand(batch_size, -1)  # (B, V)
-        return (images - mean) / std, image_mask
+
+    def _view(self, key: str, image, batch_size: int) -> Tensor:
+        img = float_tensor(key, image)
+        if img.dim() != 4 or img.shape[1] != 3:
+            raise ValueError(f"{key} must be a float (B, 3, H, W) image in [0, 1], got {tuple(img.shape)}")
+        if img.shape[0] != batch_size:
+            raise ValueError(f"{key} has batch size {img.shape[0]}, state has {batch_size}")
+        return img
 
     def _tokenize(self, tasks, batch_size: int, device) -> tuple[Tensor, Tensor]:
         if tasks is None and self.config.default_task:
@@ -197,6 +173,43 @@ class InputPreparer:
         return self._token_cache[task]
 
 
+def views_to_pixels(views: tuple[Tensor | None, ...], config: SimVLAConfig) -> Tensor:
+    """(B, V, 3, S, S) VLM input: each view resized to image_size, a blank slot all zeros, then the image
+    mean/std. Runs inside the model (and its compiled graph), on the device."""
+    size = (config.image_size, config.image_size)
+
+    def resize(v: Tensor) -> Tensor:
+        if v.shape[-2:] == size:
+            return v
+        mode = config.resize_interpolation
+        return F.interpolate(v, size=size, mode=mode, antialias=True, align_corners=False)
+
+    shown = next(v for v in views if v is not None)
+    blank = shown.new_zeros(shown.shape[0], 3, *size)
+    images = torch.stack([blank if v is None else resize(v) for v in views], dim=1)
+    mean = torch.tensor(config.image_mean, device=images.device).view(1, 1, 3, 1, 1)
+    std = torch.tensor(config.image_std, device=images.device).view(1, 1, 3, 1, 1)
+    return (images - mean) / std
+
+
+def check_values(values: dict[str, Tensor], images: dict[str, Tensor]) -> None:
+    """No NaN or inf in any tensor, images in [0, 1]: one device-side result, read on the host once."""
+    checks = [~torch.isfinite(x).all() for x in (*values.values(), *images.values())]
+    checks += [(x.amin() < -PIXEL_TOLERANCE) | (x.amax() > 1 + PIXEL_TOLERANCE) for x in images.values()]
+    if not torch.stack(checks).any():  # the one host sync
+        return
+    for name, x in {**values, **images}.items():  # something is wrong: find it (more syncs, but only now)
+        if not torch.isfinite(x).all():
+            raise ValueError(f"{name} contains NaN or inf; check the sensor data / dataset frames")
+    for name, img in images.items():
+        lo, hi = img.aminmax()
+        if lo < -PIXEL_TOLERANCE or hi > 1 + PIXEL_TOLERANCE:
+            raise ValueError(
+                f"{name} has values in [{lo:.3g}, {hi:.3g}], expected [0, 1]: divide 0-255 pixels by 255; "
+                "normalisation happens inside the policy (LeRobot's processors deliver [0, 1])"
+            )
+
+
 def authors_pixel_path(images: Tensor, via: int, size: int) -> Tensor:
     """(B, 3, H, W) in [0, 1] → (B, 3, size, size) as the authors' LIBERO serving makes it: back to the uint8
     frame, PIL bilinear to `via`, then to `size` (uint8 in between), exactly, with PIL itself."""
@@ -209,7 +222,8 @@ def authors_pixel_path(images: Tensor, via: int, size: int) -> Tensor:
 
 
 def float_tensor(name: str, x) -> Tensor:
-    """A finite float tensor as float32 (the model's dtype: float64/16 inputs are cast); else an error."""
+    """A float tensor as float32 (the model's dtype: float64/16 inputs are cast); else an error. Its values
+    are checked by `check_values`."""
     if not isinstance(x, Tensor):
         raise ValueError(
             f"{name} is a {type(x).__name__}, not a torch.Tensor: send observations through the policy's "
@@ -221,9 +235,7 @@ def float_tensor(name: str, x) -> Tensor:
             "frames.permute(0, 3, 1, 2).float() / 255 (LeRobot's datasets and env observation processing "
             "do it; the saved preprocessor does not)"
             if x.dtype == torch.uint8
-            else "convert it to float32 (the saved preprocessor keeps the dtype it is given)"
+            else "convert it to float32"
         )
         raise ValueError(f"{name} has dtype {x.dtype}; SimVLA takes float tensors: {how}")
-    if not torch.isfinite(x).all():
-        raise ValueError(f"{name} contains NaN or inf; check the sensor data / dataset frames")
     return x.float()

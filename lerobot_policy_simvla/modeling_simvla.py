@@ -1,10 +1,11 @@
 """SimVLA (paper §3): a VLM encodes the observation once, a small action transformer denoises an action chunk.
 
 `SimVLA` is the model, a plain nn.Module whose methods read top to bottom as the paper does:
-    encode        camera views + instruction → Z_t (VLM, vlm.py) → per-chunk context of the head
-    loss          flow-matching regression of ε − x at a random t (flow_matching.py)
-    sample_actions  encode once, then Euler steps over the head's velocity (action_head.py)
-`SimVLAPolicy` is the thin LeRobot wrapper around it: input checks and preparation (inputs.py), the
+    observe         camera views + instruction → Z_t (the VLM, vlm.py) → the head's per-chunk context
+    loss            flow-matching regression of ε − x at a random t (flow_matching.py)
+    sample_actions  observe once, then Euler steps over the head's velocity (action_head.py); the
+                    tensors-to-actions function, one graph under torch.compile
+`SimVLAPolicy` is the thin LeRobot wrapper around it: input checks and tokenisation (inputs.py), the
 receding-horizon action queue, optimizer groups, the training schedule, checkpoint I/O (checkpoint.py).
 """
 
@@ -33,7 +34,7 @@ from .checkpoint import (
 from .compat import add_to_model_card, save_base_policy
 from .configuration_simvla import SimVLAConfig
 from .cuda_graph import CUDAGraphed
-from .inputs import InputPreparer, ModelInputs
+from .inputs import InputPreparer, ModelInputs, views_to_pixels
 from .processor_simvla import check_saved_processors
 from .vlm import VLMBackbone, load_backbone, load_tokenizer
 
@@ -82,46 +83,30 @@ class SimVLA(nn.Module):
         if config.gradient_checkpointing:
             vlm.enable_gradient_checkpointing()
             self.head.gradient_checkpointing = True
-        self.inference_encode, self.inference_velocity = self._inference_fns(frozen_weights=False)
+        self.inference_velocity = self.velocity
+        if config.cuda_graph:
+            self.inference_velocity = CUDAGraphed(self.head.velocity, self.head)
 
-    def _inference_fns(self, frozen_weights: bool):
-        """What a predicted chunk calls: the VLM's encode once, the head's velocity at each Euler step. With
-        compile_model both are compiled (inductor, static shapes); with cuda_graph the velocity is replayed
-        from a CUDA graph. Frozen (inference-only) weights become constants of the compiled code (inductor's
-        `freezing`: folded, pre-packed where its kernels can); weights that may still train stay graph inputs,
-        so that an update reaches the next chunk."""
-        encode, velocity = self._vlm_tokens, self.head.velocity
-        if self.config.compile_model:
-            options = {"freezing": frozen_weights}
-            encode = torch.compile(encode, dynamic=False, options=options)
-            velocity = torch.compile(velocity, dynamic=False, options=options)
-        if self.config.cuda_graph:
-            velocity = CUDAGraphed(velocity, self.head)
-        return encode, velocity
+    @torch.compiler.nested_compile_region
+    def velocity(self, ctx: ObservationContext, x_t: Tensor, t: Tensor) -> Tensor:
+        """What each Euler step of a predicted chunk calls (or its CUDA-graph replay, cuda_graph): in the
+        compiled sample_actions, one region compiled once and reused by every step, not unrolled 10 times."""
+        return self.head.velocity(ctx, x_t, t)
 
-    def _vlm_tokens(self, images, image_mask, input_ids, text_mask):
-        return self.vlm.encode(images, image_mask, input_ids, text_mask)  # looked up per call: swappable
-
-    def cast_for_inference(self) -> None:
-        """bf16 weights, cast once: autocast would otherwise re-cast every fp32 weight in every chunk.
-        The weights are inference-only from here on (the fp32 masters are gone)."""
-        self.to(torch.bfloat16).requires_grad_(False)
-        self.inference_encode, self.inference_velocity = self._inference_fns(frozen_weights=True)
-
-    def encode(self, inputs: ModelInputs, vlm_tokens=None) -> ObservationContext:
-        """Once per chunk: Z_t from the VLM (`vlm_tokens`: the inference path's, maybe compiled), then the
-        head's per-chunk context. The VLM keeps activations for backward only if some VLM weight trains."""
-        vlm_tokens = vlm_tokens or self._vlm_tokens
+    def observe(self, inputs: ModelInputs) -> ObservationContext:
+        """Once per chunk: the views resized and normalised, Z_t from the VLM, then the head's context. The
+        VLM keeps activations for backward only if some VLM weight trains."""
+        images = views_to_pixels(inputs.views, self.config)  # (B, V, 3, S, S)
         vlm_trains = torch.is_grad_enabled() and any(p.requires_grad for p in self.vlm.parameters())
         with torch.set_grad_enabled(vlm_trains):
-            z, z_mask = vlm_tokens(inputs.images, inputs.image_mask, inputs.input_ids, inputs.text_mask)
-        return self.head.encode_context(z, z_mask, inputs.state)  # z (B, N, D_vlm) → head context
+            z, z_mask = self.vlm(images, inputs.image_mask, inputs.input_ids, inputs.text_mask)
+        return self.head.observe(z, z_mask, inputs.state)  # z (B, N, D_vlm) → head context
 
     def loss(
         self, inputs: ModelInputs, actions: Tensor, is_pad: Tensor | None, reduction: str = "mean"
     ) -> Tensor:
         """x_t = t·ε + (1 − t)·x at t ~ Beta(α, 1); regress v_θ(x_t, o_t, t) onto ε − x, masked by is_pad."""
-        ctx = self.encode(inputs)
+        ctx = self.observe(inputs)
         noise = torch.randn_like(actions)  # (B, H, d_a)
         t = fm.sample_time(
             actions.shape[0],
@@ -133,10 +118,10 @@ class SimVLA(nn.Module):
         return fm.masked_mse(v, fm.target_velocity(actions, noise), is_pad, reduction)
 
     def sample_actions(self, inputs: ModelInputs, noise: Tensor, **rtc) -> Tensor:
-        """Encode once, then integrate from noise (B, H, d_a) at t = 1 to normalised actions at t = 0.
+        """Observe once, then integrate from noise (B, H, d_a) at t = 1 to normalised actions at t = 0.
         `rtc`: LeRobot's Real-Time Chunking arguments of euler_integrate (guidance toward the previous
         chunk's leftover); the flow convention (x_t = t·ε + (1 − t)·x, v = ε − x) is the one it assumes."""
-        ctx = self.encode(inputs, self.inference_encode)
+        ctx = self.observe(inputs)
         return euler_integrate(
             lambda x, t: self.inference_velocity(ctx, x, t), noise, self.config.num_inference_steps, **rtc
         )
@@ -179,10 +164,34 @@ class SimVLAPolicy(PreTrainedPolicy):
         # training noise a function of (train_seed, count, rank): a resumed run continues the same trajectory.
         self.register_buffer("training_forward_passes", torch.zeros((), dtype=torch.long))
         self._trains_outside_freeze: set[str] | None = None  # recorded at the first training forward
-        self._vlm_lr_applied = False  # get_optim_params was called: the optimizer has the VLM group
-        self._announced_precision = False
+        self._optimizer_has_vlm_group = False  # get_optim_params was called
+        self._warned_vlm_lr = self._announced_precision = False
+        # bf16 inference (inference_bf16), decided here once: the weights are cast for good (an fp32 state
+        # dict loaded next is rounded on the way in) and the policy refuses to train or save.
+        self.inference_only = config.inference_bf16
+        if self.inference_only:
+            self.model.to(torch.bfloat16).requires_grad_(False)
+        # The tensors-to-actions function; compile_model compiles it (inductor, static shapes), and frozen
+        # (inference-only) weights become constants of the compiled code (inductor's `freezing`).
+        self.sample_actions = self.model.sample_actions
+        if config.compile_model:
+            options = {"freezing": self.inference_only}
+            self.sample_actions = torch.compile(self.sample_actions, dynamic=False, options=options)
         self.init_rtc_processor()
         self.reset()
+
+    def __setattr__(self, name, value):
+        """lerobot-rollout --use_torch_compile sets compile_model, then also wraps predict_action_chunk in
+        torch.compile, which would trace the tokenizer and the input checks too: with compile_model on, that
+        second wrapper is declined (the compiled tensors-to-actions function is already in place)."""
+        if (
+            name == "predict_action_chunk"
+            and self.config.compile_model
+            and getattr(value, "_torchdynamo_orig_callable", None) == self.predict_action_chunk
+        ):
+            logger.info("predict_action_chunk stays eager: compile_model already compiles views → actions")
+            return
+        super().__setattr__(name, value)
 
     # --- LeRobot API ---------------------------------------------------------------------------------
     def reset(self):
@@ -203,20 +212,14 @@ class SimVLAPolicy(PreTrainedPolicy):
         vlm = [p for p in self.model.vlm.parameters() if p.requires_grad]
         rest = [p for n, p in self.named_parameters() if not n.startswith("model.vlm.") and p.requires_grad]
         groups = [{"params": rest}]
-        self._vlm_lr_applied = True
+        self._optimizer_has_vlm_group = True
         if vlm:
             groups.append({"params": vlm, "lr": self.config.optimizer_lr * self.config.vlm_lr_multiplier})
         return groups
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         """Flow-matching loss; in training, with the freeze schedule and the per-step RNG applied."""
-        if self.config.inference_autocast_bf16:
-            raise ValueError(
-                "inference_autocast_bf16=True is an inference switch: the first predicted chunk casts the "
-                "weights to bf16 for good, and the loss needs the fp32 weights. Train with "
-                "--policy.inference_autocast_bf16=false (bf16 training is --policy.dtype=bfloat16), and "
-                "set it to true when you evaluate or deploy the checkpoint"
-            )
+        self._refuse_if_inference_only("train")
         inputs = self.prepare_inputs(batch)
         actions, is_pad = self.prepare_inputs.actions(batch, inputs.state.shape[0])
         with self._training_precision(inputs.state.device):
@@ -258,13 +261,10 @@ class SimVLAPolicy(PreTrainedPolicy):
                 f"noise is {got}, expected a float tensor of shape {shape} = (batch, chunk_size, "
                 "action_dim): one standard-normal sample per action of the chunk"
             )
-        bf16 = self.config.inference_autocast_bf16
-        if bf16 and not self._weights_in_bf16():
-            self.model.cast_for_inference()
         # no_grad inside the body, not as a decorator: mutmut (docs/mutation_testing.md) skips decorated code.
-        # Autocast casts the fp32 inputs of the matmuls (noise, state, time embedding) to bf16.
-        with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
-            actions = self.model.sample_actions(
+        # Under bf16 inference, autocast casts the fp32 inputs of the matmuls (noise, state, time embedding).
+        with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.inference_only):
+            actions = self.sample_actions(
                 inputs,
                 noise.float().to(device),
                 rtc_processor=self.rtc_processor,
@@ -339,7 +339,7 @@ class SimVLAPolicy(PreTrainedPolicy):
 
     def _warn_once_if_the_vlm_lr_group_is_missing(self):
         c = self.config
-        if self._vlm_lr_applied or c.vlm_lr_multiplier == 1.0 or c.freeze_vlm:
+        if self._optimizer_has_vlm_group or self._warned_vlm_lr or c.vlm_lr_multiplier == 1.0 or c.freeze_vlm:
             return
         logger.warning(
             "the optimizer was not built from policy.get_optim_params() (lerobot-train does that only with "
@@ -347,7 +347,7 @@ class SimVLAPolicy(PreTrainedPolicy):
             "vlm_lr_multiplier=%s × lr (T6: 1.0 collapses LIBERO to 44 %%)",
             c.vlm_lr_multiplier,
         )
-        self._vlm_lr_applied = True  # once
+        self._warned_vlm_lr = True
 
     def _apply_freeze_schedule(self):
         """The authors' warm-up (vlm_freeze_steps): only the action encoder/decoder train for N steps. It
@@ -373,8 +373,14 @@ class SimVLAPolicy(PreTrainedPolicy):
             encoder_decoder = name.startswith(("head.action_encoder.", "head.action_decoder."))
             p.requires_grad_(name in self._trains_outside_freeze and (encoder_decoder or not in_window))
 
-    def _weights_in_bf16(self) -> bool:
-        return self.model.head.pos_emb.dtype == torch.bfloat16  # a plain parameter (PEFT wraps none)
+    def _refuse_if_inference_only(self, what: str) -> None:
+        if self.inference_only:
+            raise ValueError(
+                f"this policy cannot {what}: it was built with inference_bf16=True, which casts the weights "
+                "to bf16 for inference and drops the fp32 weights. Train and save with "
+                "--policy.inference_bf16=false (bf16 training is --policy.dtype=bfloat16), and set it to "
+                "true when you evaluate or deploy the checkpoint"
+            )
 
     def _get_default_peft_targets(self) -> dict:
         return {"target_modules": PEFT_TARGET_MODULES, "modules_to_save": list(PEFT_FULLY_TRAINED)}
@@ -382,11 +388,7 @@ class SimVLAPolicy(PreTrainedPolicy):
     # --- save / load -----------------------------------------------------------------------------------
     def _save_pretrained(self, save_directory: Path, state_dict=None) -> None:
         """LeRobot's save (config.json with vlm/, model.safetensors); `state_dict`: LeRobot 0.6.1 only."""
-        if self._weights_in_bf16():
-            raise ValueError(
-                "this policy's weights were cast to bf16 for inference (inference_autocast_bf16=True), so "
-                "saving it would write rounded weights: save from a policy loaded without that switch"
-            )
+        self._refuse_if_inference_only("save")
         save_base_policy(self, save_directory, state_dict)
 
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):

@@ -1,8 +1,9 @@
-"""Pre/post-processors: LeRobot's default pipeline pair, with the stats checked before anything runs.
+"""Pre/post-processors: LeRobot's default pipeline pair, with the stats checked wherever they load.
 
 LeRobot's normalizer silently passes a feature through when its stats are missing; a SimVLA trained
 or evaluated that way produces numbers that mean nothing (users of the authors' code report 0 % success
-from exactly that), so here a normalised feature without usable stats is an error.
+from exactly that), so here a normalised feature without usable stats is an error: at build time and each
+time a saved pipeline is loaded, by any caller (the checked steps are saved with it, their stats in its JSON).
 """
 
 import json
@@ -17,8 +18,10 @@ from lerobot.processor import (
     PolicyAction,
     PolicyProcessorPipeline,
     UnnormalizerProcessorStep,
+    make_default_policy_processor_steps,
+    make_policy_processor_pipelines,
 )
-from lerobot.processor.factory import make_default_pre_post_processors
+from lerobot.processor.converters import to_tensor
 from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME, POLICY_PREPROCESSOR_DEFAULT_NAME
 from safetensors import SafetensorError
 from safetensors.torch import load_file
@@ -78,11 +81,42 @@ def check_stats(
             )
         if constant:
             # an action dim that never moved (e.g. a scripted expert's rotation): output as the constant
-            logger.warning(
-                "action dims %s of %r are constant in the dataset; the policy will output that constant",
-                constant,
-                key,
-            )
+            logger.warning("constant action dims %s of %r: the policy outputs that constant", constant, key)
+
+
+class _CheckedStats:
+    """Keeps the stats in the pipeline JSON (no state file to lose or truncate) and checks them whenever the
+    step is built, from that file or from an override (lerobot-train's fine-tuning). The subclasses bear the
+    names LeRobot registers its steps under: lerobot-train's override keys, and LeRobot keys an unregistered
+    step by its class name."""
+
+    _registry_name = None  # saved as "class": <module>.<class>, so loading imports it without the plugin
+
+    def __post_init__(self):
+        super().__post_init__()
+        check_stats(self.features, self.norm_map, self._tensor_stats, self.pipeline_file)
+
+    def get_config(self) -> dict[str, Any]:
+        stats = to_tensor({k: v for k, v in self.stats.items() if k in self.features})  # float32, as held
+        lists = {k: {n: t.tolist() for n, t in s.items()} for k, s in stats.items()}  # exact in JSON
+        return super().get_config() | {"stats": lists}
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return {}  # the stats are in get_config
+
+    def _apply_transform(self, tensor: torch.Tensor, key: str, feature_type, *, inverse: bool = False):
+        """In float32: LeRobot casts its stats to the input's dtype, so int stats would scale an int state."""
+        if not tensor.is_floating_point() and self.norm_map.get(feature_type, "IDENTITY") != "IDENTITY":
+            tensor = tensor.float()  # an IDENTITY feature (a uint8 frame) passes as given, as LeRobot's does
+        return super()._apply_transform(tensor, key, feature_type, inverse=inverse)
+
+
+class normalizer_processor(_CheckedStats, NormalizerProcessorStep):  # noqa: N801 (see _CheckedStats)
+    pipeline_file = f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json"
+
+
+class unnormalizer_processor(_CheckedStats, UnnormalizerProcessorStep):  # noqa: N801 (see _CheckedStats)
+    pipeline_file = f"{POLICY_POSTPROCESSOR_DEFAULT_NAME}.json"
 
 
 def load_stats_file(file: Path) -> dict[str, dict]:
@@ -99,12 +133,8 @@ def load_stats_file(file: Path) -> dict[str, dict]:
 
 
 def check_saved_processors(directory: Path, config: SimVLAConfig) -> None:
-    """The (un)normalizer stats saved in a checkpoint pass the same checks as at training time.
-
-    LeRobot rebuilds saved processors without any policy code (lerobot-eval, `make_pre_post_processors(
-    pretrained_path=...)`), so a broken stats file would silently normalise with the identity; loading the
-    policy from the same directory runs this first.
-    """
+    """A checkpoint saved before the checked steps holds LeRobot's own (un)normalizer, which loads its
+    stats file unchecked: loading the policy from the same directory checks them first."""
     features = {**config.input_features, **config.output_features}
     for pipeline in (POLICY_PREPROCESSOR_DEFAULT_NAME, POLICY_POSTPROCESSOR_DEFAULT_NAME):
         spec_file = Path(directory) / f"{pipeline}.json"
@@ -113,9 +143,7 @@ def check_saved_processors(directory: Path, config: SimVLAConfig) -> None:
         try:
             steps = json.loads(spec_file.read_text())["steps"]
         except (json.JSONDecodeError, KeyError) as e:
-            raise ValueError(
-                f"{spec_file} is not a processor pipeline file ({e}): re-download or re-save"
-            ) from e
+            raise ValueError(f"{spec_file} is not a processor pipeline file ({e}): re-download it") from e
         for step in steps:
             if step.get("registry_name") not in ("normalizer_processor", "unnormalizer_processor"):
                 continue
@@ -124,10 +152,8 @@ def check_saved_processors(directory: Path, config: SimVLAConfig) -> None:
                 raise FileNotFoundError(f"{stats_file} ({spec_file.name}'s stats) is missing: re-download it")
             stats = load_stats_file(stats_file)
             saved = step.get("config", {})
-            step_features = {k: features[k] for k in saved.get("features", features) if k in features}
-            check_stats(
-                step_features, saved.get("norm_map", config.normalization_mapping), stats, str(stats_file)
-            )
+            own = {k: features[k] for k in saved.get("features", features) if k in features}
+            check_stats(own, saved.get("norm_map", config.normalization_mapping), stats, str(stats_file))
 
 
 def make_simvla_pre_post_processors(
@@ -136,12 +162,11 @@ def make_simvla_pre_post_processors(
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
-    """LeRobot's rename → batch → device → normalize and unnormalize → cpu, at `normalization_eps`."""
-    check_stats(
-        {**config.input_features, **config.output_features}, config.normalization_mapping, dataset_stats
-    )
-    preprocessor, postprocessor = make_default_pre_post_processors(config, dataset_stats)
-    for step in preprocessor.steps + postprocessor.steps:
-        if isinstance(step, NormalizerProcessorStep | UnnormalizerProcessorStep):
-            step.eps = config.normalization_eps  # read at call time; the factory leaves LeRobot's 1e-8
-    return preprocessor, postprocessor
+    """LeRobot's rename → batch → device → normalize and unnormalize → cpu, the (un)normalizer checked."""
+    features = {**config.input_features, **config.output_features}
+    check_stats(features, config.normalization_mapping, dataset_stats)
+    s = make_default_policy_processor_steps(config, dataset_stats)
+    norm = dict(norm_map=config.normalization_mapping, stats=dataset_stats, eps=config.normalization_eps)
+    pre = [s.rename_observations, s.add_batch_dim, s.to_device, normalizer_processor(features, **norm)]
+    post = [unnormalizer_processor(config.output_features, **norm), s.to_cpu]
+    return make_policy_processor_pipelines(input_steps=pre, output_steps=post)

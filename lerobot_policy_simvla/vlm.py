@@ -12,9 +12,9 @@ from transformers import AutoConfig, AutoModel, AutoTokenizer, PretrainedConfig,
 
 
 class VLMBackbone(nn.Module):
-    """Interface. `encode` takes normalised views (B, V, 3, S, S), a view mask (B, V) (False = a blank
-    view, masked out), text ids (B, L) and a text mask (B, L) or None; returns tokens (B, N, D) and their
-    mask."""
+    """Interface. `forward` takes normalised views (B, V, 3, S, S), a view mask (B, V) (False = a blank view,
+    masked out; None = every view is real), text ids (B, L) and a text mask (B, L) or None; it returns
+    Z_t (B, N, D) and its mask (None = attend to every token)."""
 
     hidden_size: int
     patch_multiple: int  # image side must be a multiple of this
@@ -23,27 +23,26 @@ class VLMBackbone(nn.Module):
     # Not transformers' `_no_split_modules`: Idefics3's names attention modules and a missing decoder layer.
     layer_classes: tuple[str, ...] = ()
 
-    def encode_views(self, pixels: torch.Tensor) -> torch.Tensor:  # (N, 3, S, S) -> (N, T, D)
+    def view_tokens(self, pixels: torch.Tensor) -> torch.Tensor:  # (N, 3, S, S) -> (N, T, D)
         raise NotImplementedError
 
-    def embed_text(self, input_ids: torch.Tensor) -> torch.Tensor:
+    def text_embeddings(self, input_ids: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
 
     def fuse(self, embeds: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         raise NotImplementedError
 
-    def encode(self, images, image_mask, input_ids, text_mask):
+    def forward(self, images, image_mask, input_ids, text_mask):
         b, v = images.shape[:2]
-        views = self.encode_views(images.flatten(0, 1))  # (B·V, T, D): T tokens per view
-        views = views.reshape(b, v * views.shape[1], views.shape[2])  # (B, V·T, D)
-        tokens_per_view = views.shape[1] // v
-        mask = None  # None = attend to every token
-        if text_mask is not None or not image_mask.all():  # padded text, or blank (absent) views
-            text_mask = (
-                torch.ones_like(input_ids, dtype=torch.bool) if text_mask is None else text_mask.bool()
-            )
+        views = self.view_tokens(images.flatten(0, 1))  # (B·V, T, D): T tokens per view
+        tokens_per_view = views.shape[1]
+        views = views.reshape(b, v * tokens_per_view, views.shape[2])  # (B, V·T, D)
+        mask = None
+        if text_mask is not None or image_mask is not None:  # padded text, or blank (absent) views
+            text_mask = torch.ones_like(input_ids, dtype=torch.bool) if text_mask is None else text_mask
+            image_mask = images.new_ones(b, v, dtype=torch.bool) if image_mask is None else image_mask
             mask = torch.cat([image_mask.repeat_interleave(tokens_per_view, dim=1), text_mask], dim=1)
-        embeds = torch.cat([views, self.embed_text(input_ids).to(views.dtype)], dim=1)  # (B, V·T + L, D)
+        embeds = torch.cat([views, self.text_embeddings(input_ids).to(views.dtype)], dim=1)  # (B, V·T + L, D)
         return self.fuse(embeds, mask), mask
 
     def enable_gradient_checkpointing(self) -> None:
@@ -78,18 +77,35 @@ class SmolVLMBackbone(VLMBackbone):
         self.patch_multiple = vc.patch_size * model.config.scale_factor
         self.max_image_size = vc.image_size
 
-    def encode_views(self, pixels):
-        dtype = self.model.connector.modality_projection.proj.weight.dtype
-        feats = self.model.vision_model(pixel_values=pixels.to(dtype)).last_hidden_state
+    def view_tokens(self, pixels):
+        vision = self.model.vision_model
+        embeddings = vision.embeddings
+        pixels = pixels.to(embeddings.patch_embedding.weight.dtype)
+        x = embeddings.patch_embedding(pixels).flatten(2).transpose(1, 2)  # (N, side², D)
+        x = x + embeddings.position_embedding(full_image_positions(embeddings, pixels))
+        feats = vision.post_layernorm(vision.encoder(inputs_embeds=x).last_hidden_state)
         return self.model.connector(feats)
 
-    def embed_text(self, input_ids):
+    def text_embeddings(self, input_ids):
         return self.model.text_model.get_input_embeddings()(input_ids)
 
     def fuse(self, embeds, mask):
         return self.model.text_model(
             inputs_embeds=embeds, attention_mask=mask, use_cache=False
         ).last_hidden_state
+
+
+def full_image_positions(embeddings: nn.Module, pixels: torch.Tensor) -> torch.Tensor:
+    """The position ids Idefics3's vision embeddings give the patches of an unpadded image (its formula: the
+    patch grid bucketed onto the grid of the model's full image size, at the pixels' dtype), without its
+    boolean-mask indexing, which would stop a compiled graph and read the mask on the host."""
+    side, grid = pixels.shape[-1] // embeddings.patch_size, embeddings.num_patches_per_side
+    device = pixels.device
+    boundaries = torch.arange(1 / grid, 1.0, 1 / grid, device=device)
+    step = 1.0 / torch.tensor(float(side), device=device)
+    coords = (torch.arange(side, device=device, dtype=torch.float32) * step).clamp(max=1.0 - 1e-6)
+    buckets = torch.bucketize(coords.to(pixels.dtype), boundaries, right=True)
+    return (buckets[:, None] * grid + buckets[None, :]).flatten()  # (side²,), row-major like the patches
 
 
 class Florence2Backbone(VLMBackbone):
@@ -104,11 +120,11 @@ class Florence2Backbone(VLMBackbone):
         self.hidden_size = model.config.text_config.d_model
         self.patch_multiple = 32  # DaViT downsamples ×32
 
-    def encode_views(self, pixels):
+    def view_tokens(self, pixels):
         dtype = self.projector.image_projection.weight.dtype
         return self.projector(self.vision_tower(pixels.to(dtype)).last_hidden_state)
 
-    def embed_text(self, input_ids):
+    def text_embeddings(self, input_ids):
         return self.encoder.embed_tokens(input_ids)
 
     def fuse(self, embeds, mask):

@@ -12,9 +12,13 @@ import torch
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("WANDB_MODE", "disabled")
 BIN = Path(sys.executable).parent
-sys.path.insert(
-    0, str(Path(__file__).parents[1] / "benchmarks")
-)  # `import bench`: the benchmark is not in the package
+
+
+@pytest.fixture(autouse=True)
+def fresh_torch_compile():
+    """Each test compiles from scratch: dynamo's recompile limit (8 per code object) counts across the tests
+    of one process, and many tests build policies that compile the same `SimVLA.sample_actions`."""
+    torch.compiler.reset()
 
 
 @pytest.fixture(scope="session")

@@ -35,24 +35,24 @@ def test_each_mode_outputs_a_velocity_and_ignores_padded_context(conditioning):
         for m in [b.modulation for b in head.blocks] + [head.final_modulation]:
             torch.nn.init.normal_(m.weight, std=0.1)
     z, mask, state, x_t, t = inputs()
-    v = head.velocity(head.encode_context(z, mask, state), x_t, t)
+    v = head.velocity(head.observe(z, mask, state), x_t, t)
     assert v.shape == (2, 10, 7)
     z2 = z.clone()
     z2[1, 8:] = 1e3  # garbage in padded slots must not leak
-    assert torch.allclose(head.velocity(head.encode_context(z2, mask, state), x_t, t), v, atol=1e-5)
+    assert torch.allclose(head.velocity(head.observe(z2, mask, state), x_t, t), v, atol=1e-5)
     z3 = z.clone()
     z3[1, :8] += 1.0  # but real tokens must matter
-    assert not torch.allclose(head.velocity(head.encode_context(z3, mask, state), x_t, t)[1], v[1], atol=1e-4)
+    assert not torch.allclose(head.velocity(head.observe(z3, mask, state), x_t, t)[1], v[1], atol=1e-4)
 
 
 def test_without_mask_padded_tokens_do_influence_the_output():
     """The authors' unmasked layout (mask_padding=False) lets padding leak: the fix is observable."""
     head = tiny_head()
     z, _, state, x_t, t = inputs()
-    v = head.velocity(head.encode_context(z, None, state), x_t, t)
+    v = head.velocity(head.observe(z, None, state), x_t, t)
     z2 = z.clone()
     z2[1, 8:] = 10.0
-    assert not torch.allclose(head.velocity(head.encode_context(z2, None, state), x_t, t)[1], v[1], atol=1e-4)
+    assert not torch.allclose(head.velocity(head.observe(z2, None, state), x_t, t)[1], v[1], atol=1e-4)
 
 
 def test_adaln_zero_init_is_applied():
@@ -75,7 +75,7 @@ def test_sequence_longer_than_position_table_is_refused():
         max_len=16,
     )
     with pytest.raises(ValueError, match="max_len"):
-        head.encode_context(torch.randn(1, 12, 24), None, torch.randn(1, 8))
+        head.observe(torch.randn(1, 12, 24), None, torch.randn(1, 8))
 
 
 def test_invalid_head_shapes_are_refused_by_the_config():
@@ -96,12 +96,10 @@ def test_adaln_condition_pools_the_valid_context_tokens():
     one_valid[:, 2] = True
     with torch.no_grad():
         tokens, proprio = head.context_proj(z), head.state_proj(state)
-        unmasked = head.encode_context(z, None, state).cond
+        unmasked = head.observe(z, None, state).cond
         assert torch.allclose(unmasked, tokens.mean(1) + proprio, atol=1e-6)
-        assert torch.equal(head.encode_context(z, torch.ones(2, 6, dtype=torch.bool), state).cond, unmasked)
-        assert torch.allclose(
-            head.encode_context(z, one_valid, state).cond, tokens[:, 2] + proprio, atol=1e-6
-        )
+        assert torch.equal(head.observe(z, torch.ones(2, 6, dtype=torch.bool), state).cond, unmasked)
+        assert torch.allclose(head.observe(z, one_valid, state).cond, tokens[:, 2] + proprio, atol=1e-6)
 
 
 def test_attention_dropout_applies_in_training_only():
@@ -118,9 +116,9 @@ def test_the_sequence_may_fill_max_len_exactly():
     """chunk_size + VLM tokens = max_len fits the position embedding; one token more is an error."""
     head = tiny_head(max_len=16)  # chunk 10 + 6 context tokens
     with torch.no_grad():
-        head.encode_context(torch.randn(1, 6, 24), None, torch.randn(1, 8))
+        head.observe(torch.randn(1, 6, 24), None, torch.randn(1, 8))
         with pytest.raises(ValueError, match="exceeds max_len 16"):
-            head.encode_context(torch.randn(1, 7, 24), None, torch.randn(1, 8))
+            head.observe(torch.randn(1, 7, 24), None, torch.randn(1, 8))
 
 
 def test_position_embedding_starts_at_the_authors_scale():

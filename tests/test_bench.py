@@ -3,8 +3,9 @@ its tables."""
 
 import pytest
 import torch
-from bench import counted_flops, memory_table, simvla_flops
 from conftest import make_batch, make_config
+from flops import counted_flops, simvla_flops  # benchmarks/, on sys.path by pyproject's pytest `pythonpath`
+from report import memory_table
 
 from lerobot_policy_simvla import SimVLAPolicy
 

@@ -10,6 +10,7 @@ from conftest import make_batch, make_config, render_card, run_cli, tiny_policy_
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
 from lerobot_policy_simvla import SimVLAPolicy
+from lerobot_policy_simvla.inputs import views_to_pixels
 
 
 def tiny_policy(vlm_dir, **overrides) -> SimVLAPolicy:
@@ -43,7 +44,7 @@ def rtc_distances(policy: SimVLAPolicy, delay: int) -> tuple[float, float]:
 
 
 @pytest.mark.parametrize(
-    "fast", [{}, {"compile_model": True}, {"compile_model": True, "inference_autocast_bf16": True}]
+    "fast", [{}, {"compile_model": True}, {"compile_model": True, "inference_bf16": True}]
 )
 def test_rtc_guidance_pulls_the_delayed_actions_onto_the_leftover(tiny_smolvlm, fast):
     policy = tiny_policy(tiny_smolvlm, **fast)
@@ -98,8 +99,8 @@ def test_rtc_refuses_select_action_and_cuda_graph(tiny_smolvlm):
 # --- one compile flag -----------------------------------------------------------------------------------
 def test_compile_model_is_the_flag(tiny_smolvlm):
     compiled, plain = tiny_policy(tiny_smolvlm, compile_model=True), tiny_policy(tiny_smolvlm)
-    assert compiled.model.inference_velocity != compiled.model.head.velocity  # compiled
-    assert plain.model.inference_velocity == plain.model.head.velocity  # the bound method itself
+    assert compiled.sample_actions._torchdynamo_orig_callable == compiled.model.sample_actions  # compiled
+    assert plain.sample_actions == plain.model.sample_actions  # the bound method itself
 
 
 # --- cameras absent from an observation ----------------------------------------------------------------
@@ -109,7 +110,7 @@ def test_absent_views_are_blank_and_masked_out_of_the_vlm(tiny_smolvlm):
     with pytest.raises(KeyError, match="--policy.empty_cameras=1"):
         tiny_policy(tiny_smolvlm).prepare_inputs(batch)
     policy = tiny_policy(tiny_smolvlm, empty_cameras=1)
-    assert policy.config.cameras == [
+    assert policy.config.views == [
         "observation.images.image",
         "observation.images.image2",
         "observation.images.empty_camera_0",
@@ -117,11 +118,11 @@ def test_absent_views_are_blank_and_masked_out_of_the_vlm(tiny_smolvlm):
     inputs = policy.prepare_inputs(batch)  # image2 absent, the placeholder always
     assert inputs.image_mask.tolist() == [[True, False, False]] * 2
     # The VLM's tokens for the present view and the text do not depend on what the blank views hold.
-    vlm = policy.model.vlm
-    noisy = inputs.images.clone()
+    vlm, images = policy.model.vlm, views_to_pixels(inputs.views, policy.config)
+    noisy = images.clone()
     noisy[:, 1:] = torch.randn_like(noisy[:, 1:])
-    z, mask = vlm.encode(inputs.images, inputs.image_mask, inputs.input_ids, inputs.text_mask)
-    z_noisy, _ = vlm.encode(noisy, inputs.image_mask, inputs.input_ids, inputs.text_mask)
+    z, mask = vlm(images, inputs.image_mask, inputs.input_ids, inputs.text_mask)
+    z_noisy, _ = vlm(noisy, inputs.image_mask, inputs.input_ids, inputs.text_mask)
     assert torch.allclose(z[mask], z_noisy[mask], atol=1e-5)
     per_view = (mask.shape[1] - inputs.input_ids.shape[1]) // 3
     assert mask[:, :per_view].all() and not mask[:, per_view : 3 * per_view].any()  # the head's mask too

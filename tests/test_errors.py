@@ -117,10 +117,10 @@ BATCH_CASES = {
 def test_bad_observation(policy, case):
     corrupt, error, message = BATCH_CASES[case]
     calls = []
-    policy.model.vlm.encode = lambda *a, **k: calls.append(1)  # would record any compute before the check
+    policy.model.vlm.forward = lambda *a, **k: calls.append(1)  # would record any compute before the check
     with pytest.raises(error, match=message):
         policy.predict_action_chunk(corrupt(make_batch()))
-    del policy.model.vlm.encode
+    del policy.model.vlm.forward
     assert calls == []
 
 
@@ -487,12 +487,16 @@ def test_checkpoint_features_that_do_not_match_the_weights(saved):
         SimVLAPolicy.from_pretrained(saved, config=config)
 
 
-# --- saved processors: checked when the policy loads (lerobot-eval then loads them unchecked) --------
+# --- saved processors of a checkpoint from before the checked steps (LeRobot's steps, a stats file each):
+# checked when the policy loads (lerobot-eval then loads them unchecked). Today's steps check their own stats
+# wherever they load: tests/test_processor_stats.py
 @pytest.fixture(scope="module")
 def saved_with_processors(policy, tmp_path_factory):
+    from lerobot.processor import make_default_pre_post_processors
+
     path = tmp_path_factory.mktemp("ckpt_pp") / "p"
     policy.save_pretrained(path)
-    for pipeline in make_simvla_pre_post_processors(policy.config, STATS):
+    for pipeline in make_default_pre_post_processors(policy.config, STATS):
         pipeline.save_pretrained(path)
     return path
 

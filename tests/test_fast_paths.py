@@ -1,11 +1,14 @@
 """Inference fast paths keep the math: each flag gives the plain path's actions (bf16 within tolerance)."""
 
 import math
+import sys
+from pathlib import Path
 
 import pytest
 import torch
 from conftest import make_batch, make_config, tiny_head
 
+import lerobot_policy_simvla
 from lerobot_policy_simvla import SimVLAPolicy
 from lerobot_policy_simvla.action_head import ActionHead
 
@@ -32,17 +35,19 @@ def plain_and_fast_actions(vlm, **flags):
 
 
 def test_bf16_inference_matches_fp32_within_bf16_tolerance(tiny_smolvlm):
-    a, b = plain_and_fast_actions(tiny_smolvlm, inference_autocast_bf16=True)
+    a, b = plain_and_fast_actions(tiny_smolvlm, inference_bf16=True)
     assert b.dtype == torch.float32
     assert not torch.equal(a, b)  # it really ran in bf16
     assert torch.allclose(a, b, atol=0.1, rtol=0.05), (a - b).abs().max()
 
 
 def test_bf16_weights_are_cast_once_and_stay_near_the_autocast_path(tiny_smolvlm):
-    """The switch casts the weights at the first chunk instead of autocasting fp32 weights every chunk."""
+    """The switch casts the weights when the policy is built instead of autocasting fp32 weights every chunk;
+    an fp32 state dict loaded afterwards is rounded on the way in."""
     torch.manual_seed(0)
     plain = SimVLAPolicy(make_config(tiny_smolvlm)).eval()
-    fast = SimVLAPolicy(make_config(tiny_smolvlm, inference_autocast_bf16=True)).eval()
+    fast = SimVLAPolicy(make_config(tiny_smolvlm, inference_bf16=True)).eval()
+    assert {p.dtype for p in fast.parameters()} == {torch.bfloat16} and fast.inference_only  # at build
     fast.load_state_dict(plain.state_dict())
     batch, noise = make_batch(), torch.randn(2, 10, 7)
     fp32 = plain.predict_action_chunk(batch, noise=noise)
@@ -60,11 +65,11 @@ def test_bf16_weights_are_cast_once_and_stay_near_the_autocast_path(tiny_smolvlm
 
 
 def test_bf16_inference_refuses_training_and_saving(tiny_smolvlm, tmp_path):
-    policy = SimVLAPolicy(make_config(tiny_smolvlm, inference_autocast_bf16=True))
-    with pytest.raises(ValueError, match="inference_autocast_bf16=True is an inference switch"):
+    policy = SimVLAPolicy(make_config(tiny_smolvlm, inference_bf16=True))
+    with pytest.raises(ValueError, match="cannot train: it was built with inference_bf16=True"):
         policy.forward(make_batch())
     policy.eval().predict_action_chunk(make_batch())
-    with pytest.raises(ValueError, match="weights were cast to bf16 for inference"):
+    with pytest.raises(ValueError, match="cannot save: it was built with inference_bf16=True"):
         policy.save_pretrained(tmp_path / "ckpt")
 
 
@@ -92,8 +97,8 @@ def test_compiled_model_sees_weights_updated_in_place(tiny_smolvlm):
 
 def test_compiled_model_on_frozen_bf16_weights_matches_eager_bf16(tiny_smolvlm):
     """bf16 + compile_model: inductor folds the inference-only weights in (freezing); same actions."""
-    eager = plain_and_fast_actions(tiny_smolvlm, inference_autocast_bf16=True)[1]
-    compiled = plain_and_fast_actions(tiny_smolvlm, inference_autocast_bf16=True, compile_model=True)[1]
+    eager = plain_and_fast_actions(tiny_smolvlm, inference_bf16=True)[1]
+    compiled = plain_and_fast_actions(tiny_smolvlm, inference_bf16=True, compile_model=True)[1]
     assert (eager - compiled).abs().max() <= 0.02, (eager - compiled).abs().max()
 
 
@@ -124,8 +129,8 @@ def test_prefix_cache_variant_equals_its_masked_full_sequence():
     z, state, x_t, t = torch.randn(2, 12, 24), torch.randn(2, 8), torch.randn(2, 10, 7), torch.rand(2)
     mask = torch.ones(2, 12, dtype=torch.bool)
     mask[1, 9:] = False
-    ctx = head.encode_context(z, mask, state)
-    assert len(ctx.layer_kv) == 3  # context keys/values computed once, then reused by every Euler step
+    ctx = head.observe(z, mask, state)
+    assert len(ctx.prefix_kv) == 3  # context keys/values computed once, then reused by every Euler step
     assert torch.allclose(
         head.velocity(ctx, x_t, t), masked_reference(head, z, mask, state, x_t, t), atol=1e-5
     )
@@ -134,7 +139,7 @@ def test_prefix_cache_variant_equals_its_masked_full_sequence():
     )
     full.load_state_dict(head.state_dict())  # same weights, paper layout: context does see actions -> differs
     assert not torch.allclose(
-        full.eval().velocity(full.encode_context(z, mask, state), x_t, t),
+        full.eval().velocity(full.observe(z, mask, state), x_t, t),
         head.velocity(ctx, x_t, t),
         atol=1e-4,
     )
@@ -198,7 +203,7 @@ needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA grap
         {"context_attends_actions": False},
         {"conditioning": "cross_attention"},
         {"conditioning": "adaln"},
-        {"inference_autocast_bf16": True},
+        {"inference_bf16": True},
     ],
 )
 def test_cuda_graph_replays_the_plain_path(tiny_smolvlm, variant):
@@ -234,3 +239,116 @@ def test_graph_replay_is_refused_on_a_cpu_and_with_compile(tiny_smolvlm):
         policy.predict_action_chunk(make_batch())
     with pytest.raises(ValueError, match="cuda_graph and compile_model are alternatives"):
         make_config(tiny_smolvlm, cuda_graph=True, compile_model=True)
+
+
+# --- the predict path: one host sync per chunk, one graph -------------------------------------------------
+PACKAGE = str(Path(lerobot_policy_simvla.__file__).parent)
+SYNCS = ("__bool__", "__int__", "__float__", "item", "tolist", "cpu", "numpy")  # each waits for the device
+
+
+def count_plugin_syncs(monkeypatch) -> list[str]:
+    """Patch every Tensor method that reads a value on the host; record each call whose nearest caller
+    outside torch is this package's code (transformers' and LeRobot's own calls are theirs)."""
+    sites: list[str] = []
+    torch_dir = str(Path(torch.__file__).parent)
+
+    def counted(name, original):
+        def method(self, *args, **kwargs):
+            frame = sys._getframe(1)
+            while frame is not None and frame.f_code.co_filename.startswith(torch_dir):
+                frame = frame.f_back
+            if frame is not None and frame.f_code.co_filename.startswith(PACKAGE):
+                sites.append(f"{Path(frame.f_code.co_filename).name}:{frame.f_lineno} {name}")
+            return original(self, *args, **kwargs)
+
+        return method
+
+    for name in SYNCS:
+        monkeypatch.setattr(torch.Tensor, name, counted(name, getattr(torch.Tensor, name)))
+    return sites
+
+
+def test_the_second_chunk_of_an_episode_reads_the_device_once(tiny_smolvlm, monkeypatch):
+    """Keys, shapes and dtypes are checked on the host; every value check (NaN, pixel range) is one fused
+    device result read once. Two cameras, padded text, the default concat head."""
+    policy = SimVLAPolicy(make_config(tiny_smolvlm)).eval()
+    batch = make_batch(batch_size=1)
+    for _ in range(policy.config.n_action_steps):  # the first chunk: the tokenizer cache fills
+        policy.select_action(batch)
+    sites = count_plugin_syncs(monkeypatch)
+    for _ in range(policy.config.n_action_steps):  # the second chunk, and the queue it fills
+        policy.select_action(batch)
+    assert len(sites) == 1 and "inputs.py" in sites[0], sites
+
+
+def test_a_nan_arriving_mid_episode_still_fails_with_its_key(tiny_smolvlm):
+    policy = SimVLAPolicy(make_config(tiny_smolvlm)).eval()
+    batch = make_batch(batch_size=1)
+    for _ in range(policy.config.n_action_steps):
+        policy.select_action(batch)
+    batch["observation.images.image2"][0, 0, 3, 3] = float("nan")
+    with pytest.raises(ValueError, match="observation.images.image2 contains NaN"):
+        policy.select_action(batch)
+
+
+@pytest.mark.parametrize("side", [64, 48, 40])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_full_image_positions_are_the_vision_embeddings_own(tiny_smolvlm, side, dtype):
+    """Our position ids for an unpadded image equal what Idefics3's embeddings compute with a full patch mask
+    (its boolean-indexing path), at every image size the grid is bucketed from, in fp32 and bf16."""
+    from lerobot_policy_simvla.vlm import full_image_positions
+
+    policy = SimVLAPolicy(make_config(tiny_smolvlm))
+    embeddings = policy.model.vlm.model.vision_model.embeddings.to(dtype)
+    pixels = torch.rand(2, 3, side, side).to(dtype)
+    n = side // embeddings.patch_size
+    theirs = embeddings(pixels, patch_attention_mask=torch.ones(2, n, n, dtype=torch.bool))
+    ours = embeddings.patch_embedding(pixels).flatten(2).transpose(1, 2)
+    ours = ours + embeddings.position_embedding(full_image_positions(embeddings, pixels))
+    assert torch.equal(ours, theirs)
+
+
+def test_view_tokens_equal_the_vision_models_own_forward(tiny_smolvlm):
+    vlm = SimVLAPolicy(make_config(tiny_smolvlm)).model.vlm
+    pixels = torch.rand(3, 3, 48, 48)
+    theirs = vlm.model.connector(vlm.model.vision_model(pixel_values=pixels).last_hidden_state)
+    assert torch.equal(vlm.view_tokens(pixels), theirs)
+
+
+@pytest.mark.parametrize(
+    "vlm, flags",
+    [
+        ("tiny_smolvlm", {}),
+        ("tiny_smolvlm", {"context_attends_actions": False}),
+        ("tiny_smolvlm", {"conditioning": "cross_attention"}),
+        ("tiny_smolvlm", {"conditioning": "adaln"}),
+        ("tiny_smolvlm", {"empty_cameras": 1}),
+        ("tiny_florence2", {}),
+    ],
+    ids=["concat", "prefix cache", "cross_attention", "adaln", "a blank view", "florence2"],
+)
+def test_views_to_actions_trace_as_one_graph(request, vlm, flags):
+    """The model's tensors-to-actions function (resize and normalisation of the views, the VLM, the Euler
+    loop) has no graph break: torch.compile(fullgraph=True) accepts it (the eager backend: tracing only)."""
+    policy = SimVLAPolicy(make_config(request.getfixturevalue(vlm), **flags)).eval()
+    inputs = policy.prepare_inputs(make_batch(batch_size=1, size=48))  # resized to 64 inside the graph
+    noise = torch.randn(1, policy.config.chunk_size, policy.config.action_dim)
+    assert inputs.text_mask is not None and not inputs.text_mask.all()  # padded text: a real mask
+    graph = torch.compile(policy.model.sample_actions, fullgraph=True, backend="eager", dynamic=False)
+    with torch.no_grad():
+        assert torch.allclose(graph(inputs, noise), policy.model.sample_actions(inputs, noise), atol=1e-5)
+
+
+def test_rollouts_compile_wrapper_is_declined_when_compile_model_compiles_the_model(tiny_smolvlm):
+    """lerobot-rollout --use_torch_compile sets compile_model, then wraps predict_action_chunk itself (which
+    would trace the tokenizer): the policy keeps its own method and the compiled tensors-to-actions one."""
+    from lerobot.rollout.context import _wrap_predict_action_chunk_with_torch_compile as rollout_wrap
+
+    compiled = SimVLAPolicy(make_config(tiny_smolvlm, compile_model=True))
+    assert rollout_wrap(compiled, backend="inductor", mode="default")
+    assert compiled.predict_action_chunk.__func__ is SimVLAPolicy.predict_action_chunk
+    plain = SimVLAPolicy(make_config(tiny_smolvlm))  # a user's own wrapper, without compile_model, is kept
+    rollout_wrap(plain, backend="inductor", mode="default")
+    assert plain.predict_action_chunk._torchdynamo_orig_callable == SimVLAPolicy.predict_action_chunk.__get__(
+        plain
+    )

@@ -37,8 +37,10 @@ def test_golden_checkpoint_predicts_the_same_actions(variant):
 
 
 def test_processors_rebuilt_from_the_config_equal_the_saved_ones(tmp_path):
-    """make_simvla_pre_post_processors (LeRobot's default factory + eps) writes the same files as before."""
-    import json
+    """make_simvla_pre_post_processors, from the stats these checkpoints saved with LeRobot's own steps (the
+    format before the checked steps), writes steps that load back with the same config and the same stats
+    of their features, bit for bit (now in the pipeline JSON, not a stats file)."""
+    from lerobot.policies.factory import make_pre_post_processors
 
     from lerobot_policy_simvla import make_simvla_pre_post_processors
     from lerobot_policy_simvla.processor_simvla import load_stats_file
@@ -48,10 +50,13 @@ def test_processors_rebuilt_from_the_config_equal_the_saved_ones(tmp_path):
     stats = load_stats_file(path / "policy_preprocessor_step_3_normalizer_processor.safetensors")
     for pipeline in make_simvla_pre_post_processors(config, stats):
         pipeline.save_pretrained(tmp_path)
-    for saved in path.glob("policy_*"):
-        rebuilt = tmp_path / saved.name
-        if saved.suffix == ".json":
-            assert json.loads(rebuilt.read_text()) == json.loads(saved.read_text()), saved.name
-        else:
-            a, b = load_file(rebuilt), load_file(saved)
-            assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), saved.name
+    assert not list(tmp_path.glob("*.safetensors"))
+    saved, rebuilt = (make_pre_post_processors(config, pretrained_path=str(p)) for p in (path, tmp_path))
+    for old, new in zip(saved, rebuilt, strict=True):
+        for a, b in zip(old.steps, new.steps, strict=True):
+            assert {k: v for k, v in b.get_config().items() if k != "stats"} == a.get_config()
+            held = {f"{k}.{n}": t for k, s in getattr(b, "_tensor_stats", {}).items() for n, t in s.items()}
+            kept = {
+                k: v for k, v in a.state_dict().items() if k.rsplit(".", 1)[0] in getattr(a, "features", {})
+            }
+            assert held.keys() == kept.keys() and all(torch.equal(held[k], kept[k]) for k in held)

@@ -12,7 +12,7 @@ from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature
 
 from lerobot_policy_simvla import SimVLAConfig, SimVLAPolicy, make_simvla_pre_post_processors
 from lerobot_policy_simvla.action_head import Block
-from lerobot_policy_simvla.inputs import InputPreparer
+from lerobot_policy_simvla.inputs import InputPreparer, views_to_pixels
 from lerobot_policy_simvla.modeling_simvla import head_from_config
 
 # field: (paper default, source: §/Table of the paper, or "authors" where only their code says it)
@@ -56,7 +56,7 @@ DEFAULTS = {
     "vlm_freeze_steps": (0, "Table 7: no warm-up (the authors' code has an optional 1000)"),
     "dtype": ("bfloat16", "Table 7"),
     # the fast paths are opt-in: the plain path is the reference the paper's numbers come from
-    "inference_autocast_bf16": (False, "fp32 at serving, as the authors"),
+    "inference_bf16": (False, "fp32 at serving, as the authors"),
     "compile_model": (False, "plain eager head"),
     "empty_cameras": (0, "LeRobot's (SmolVLA, pi0): every camera present"),
     "rtc_config": (None, "plain receding horizon; lerobot-rollout --inference.type=rtc sets it"),
@@ -167,7 +167,8 @@ def test_euler_steps_receding_horizon_and_inputs_built_from_the_defaults(tiny_sm
     dropouts = {m.p for m in policy.model.head.modules() if isinstance(m, torch.nn.Dropout)}
     assert dropouts == {0.1} and policy.model.head.blocks[0].attn.dropout == 0.1
     assert all(p.requires_grad for p in policy.model.vlm.parameters())  # not frozen
-    assert policy.model.inference_velocity == policy.model.head.velocity  # not compiled, no CUDA graph
+    assert policy.sample_actions == policy.model.sample_actions  # not compiled
+    assert policy.model.inference_velocity == policy.model.velocity  # no CUDA graph
     assert not policy.model.head.gradient_checkpointing
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=False):
         policy.reset()
@@ -190,9 +191,10 @@ def test_images_are_resized_to_384_bilinear_and_imagenet_normalised(tiny_smolvlm
     )
     prepare = InputPreparer(config, AutoTokenizer.from_pretrained(tiny_smolvlm))
     image = torch.rand(1, 3, 256, 256, generator=torch.Generator().manual_seed(0))
-    images = prepare(
+    inputs = prepare(
         {"observation.images.image": image, "observation.state": torch.zeros(1, 8), "task": ["pick"]}
-    ).images
+    )
+    images = views_to_pixels(inputs.views, config)
     resized = torch.nn.functional.interpolate(image, size=(384, 384), mode="bilinear", antialias=True)
     mean = torch.tensor((0.485, 0.456, 0.406)).view(1, 3, 1, 1)
     std = torch.tensor((0.229, 0.224, 0.225)).view(1, 3, 1, 1)

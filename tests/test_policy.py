@@ -7,6 +7,7 @@ import torch
 from conftest import make_batch, make_config
 
 from lerobot_policy_simvla import SimVLAPolicy
+from lerobot_policy_simvla.inputs import views_to_pixels
 from lerobot_policy_simvla.processor_simvla import make_simvla_pre_post_processors
 
 
@@ -18,13 +19,13 @@ def policy(tiny_smolvlm):
 
 def count_vlm_calls(policy):
     calls = []
-    original = policy.model.vlm.encode
+    original = policy.model.vlm.forward
 
     def counting(*a, **k):
         calls.append(1)
         return original(*a, **k)
 
-    policy.model.vlm.encode = counting
+    policy.model.vlm.forward = counting
     return calls
 
 
@@ -223,26 +224,30 @@ def test_text_padding_is_masked_in_a_bidirectional_vlm(tiny_florence2, mask_padd
     _, text_mask = policy.prepare_inputs._tokenize(make_batch()["task"], 2, "cpu")
     ids2 = inputs.input_ids.clone()
     ids2[~text_mask] = 5  # other pad ids
-    z, _ = policy.model.vlm.encode(inputs.images, inputs.image_mask, inputs.input_ids, inputs.text_mask)
-    z2, _ = policy.model.vlm.encode(inputs.images, inputs.image_mask, ids2, inputs.text_mask)
+    images = views_to_pixels(inputs.views, policy.config)
+    z, _ = policy.model.vlm(images, inputs.image_mask, inputs.input_ids, inputs.text_mask)
+    z2, _ = policy.model.vlm(images, inputs.image_mask, ids2, inputs.text_mask)
     n_img = z.shape[1] - text_mask.shape[1]
     real = torch.cat([torch.ones(2, n_img, dtype=torch.bool), text_mask], 1)
     assert torch.allclose(z[real], z2[real], atol=1e-5) == mask_padding
 
 
 def test_processors_normalize_and_unnormalize(policy):
+    from lerobot.processor import NormalizerProcessorStep
+
     stats = {
         "observation.state": {"mean": torch.full((8,), 2.0), "std": torch.full((8,), 4.0)},
         "action": {"mean": torch.full((7,), 1.0), "std": torch.full((7,), 0.5)},
     }
     pre, post = make_simvla_pre_post_processors(policy.config, stats)
     names = [s.__class__.__name__ for s in pre.steps]
-    assert names == [
+    assert names == [  # the (un)normalizer: LeRobot's, subclassed to check its stats where it loads
         "RenameObservationsProcessorStep",
         "AddBatchDimensionProcessorStep",
         "DeviceProcessorStep",
-        "NormalizerProcessorStep",
+        "normalizer_processor",
     ]
+    assert isinstance(pre.steps[3], NormalizerProcessorStep)
     batch = make_batch()
     out = pre(dict(batch))
     assert torch.allclose(out["observation.state"], (batch["observation.state"] - 2.0) / 4.0, atol=1e-6)
@@ -255,12 +260,12 @@ def test_invalid_views_are_masked_out(policy):
     """Valid views form a prefix; an invalid view's pixels cannot reach the other tokens."""
     batch = make_batch()
     inputs = policy.prepare_inputs(batch)
-    images, ids, mask = inputs.images, inputs.input_ids, inputs.text_mask
+    images, ids, mask = views_to_pixels(inputs.views, policy.config), inputs.input_ids, inputs.text_mask
     view_mask = torch.tensor([[True, True], [True, False]])
-    z, z_mask = policy.model.vlm.encode(images, view_mask, ids, mask)
+    z, z_mask = policy.model.vlm(images, view_mask, ids, mask)
     other = images.clone()
     other[1, 1] = torch.randn_like(other[1, 1])
-    z2, _ = policy.model.vlm.encode(other, view_mask, ids, mask)
+    z2, _ = policy.model.vlm(other, view_mask, ids, mask)
     assert torch.allclose(z[z_mask], z2[z_mask], atol=1e-5)
     assert not z_mask[1, 16:32].any() and z_mask[0, 16:32].all()  # 16 tokens per 64 px view of the tiny VLM
 
@@ -281,8 +286,13 @@ def test_authors_pixel_path_is_pils_two_step_resize(tiny_smolvlm):
         expected = np.asarray(pil.resize((64, 64), Image.BILINEAR))
         assert torch.equal(out, torch.from_numpy(expected.copy()).permute(2, 0, 1).float() / 255)
     batch = make_batch(size=256) | {"observation.images.image": frames.float() / 255}
-    authors = SimVLAPolicy(make_config(tiny_smolvlm, authors_resize_via=224)).prepare_inputs(batch).images
-    plain = SimVLAPolicy(make_config(tiny_smolvlm)).prepare_inputs(batch).images
+    authors, plain = (
+        views_to_pixels(p.prepare_inputs(batch).views, p.config)
+        for p in (
+            SimVLAPolicy(make_config(tiny_smolvlm, authors_resize_via=224)),
+            SimVLAPolicy(make_config(tiny_smolvlm)),
+        )
+    )
     assert authors.shape == plain.shape == (2, 2, 3, 64, 64)
     assert (authors - plain).abs().max() > 0.05
 
@@ -395,11 +405,11 @@ def test_the_vlm_keeps_activations_only_when_some_vlm_weight_trains(tiny_smolvlm
         policy = SimVLAPolicy(make_config(tiny_smolvlm, freeze_vlm=freeze)).train(train)
         grad_modes = []
 
-        def recording(*a, original=policy.model.vlm.encode, modes=grad_modes):
+        def recording(*a, original=policy.model.vlm.forward, modes=grad_modes):
             modes.append(torch.is_grad_enabled())
             return original(*a)
 
-        policy.model.vlm.encode = recording
+        policy.model.vlm.forward = recording
         if train:
             policy.forward(make_batch())
         else:
@@ -410,10 +420,11 @@ def test_the_vlm_keeps_activations_only_when_some_vlm_weight_trains(tiny_smolvlm
 def test_the_heads_context_mask_hides_the_text_padding(policy):
     """The fix that matters for SmolVLM (a causal LM padded on the right): the head never attends pads."""
     inputs = policy.prepare_inputs(make_batch())
-    ctx = policy.model.encode(inputs)
-    h, text = policy.config.chunk_size, inputs.text_mask
-    assert ctx.mask is not None and ctx.mask[:, :h].all()  # the action tokens
-    assert torch.equal(ctx.mask[:, -text.shape[1] :], text)  # real text tokens only
+    ctx = policy.model.observe(inputs)
+    text = inputs.text_mask
+    assert ctx.token_mask is not None and ctx.token_mask.shape == ctx.tokens.shape[:2]  # (B, L) context
+    assert ctx.token_mask[:, : -text.shape[1]].all()  # the views
+    assert torch.equal(ctx.token_mask[:, -text.shape[1] :], text)  # real text tokens only
     assert not text.all()  # the instructions are shorter than tokenizer_max_length: pads exist
 
 
@@ -485,7 +496,7 @@ def test_loss_equals_a_hand_computation_at_a_fixed_noise_and_time(tiny_smolvlm, 
     monkeypatch.setattr(flow_matching, "sample_time", lambda *a, **kw: t.clone())
     with torch.no_grad():
         loss = policy.model.loss(inputs, x, is_pad)
-        ctx = policy.model.encode(inputs)
+        ctx = policy.model.observe(inputs)
         x_t = t[:, None, None] * eps + (1 - t[:, None, None]) * x
         err = (policy.model.head.velocity(ctx, x_t, t) - (eps - x)) ** 2
     expected = err[~batch["action_is_pad"]].mean()
@@ -507,7 +518,7 @@ def test_a_predicted_chunk_equals_a_hand_euler_integration(tiny_smolvlm):
     noise = torch.randn(2, 10, 7, generator=torch.Generator().manual_seed(2))
     actions = policy.predict_action_chunk(batch, noise=noise)
     with torch.no_grad():
-        ctx = policy.model.encode(policy.prepare_inputs(batch))
+        ctx = policy.model.observe(policy.prepare_inputs(batch))
         x = noise.clone()
         for k in range(steps):
             x = x - policy.model.head.velocity(ctx, x, torch.full((2,), 1 - k / steps)) / steps

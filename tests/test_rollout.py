@@ -1,4 +1,4 @@
-"""`lerobot-rollout` end to end on the fake robot `simvla_fake` (tests/plugins): the real console script
+"""`lerobot-rollout` end to end on the fake robot `simvla_fake` (benchmarks/): the real console script
 runs a tiny SimVLA checkpoint whose features are the ones rollout builds from the robot, with sync
 inference and with Real-Time Chunking. The robot logs every action it receives; the plugin's probe logs every
 predict_action_chunk call (SIMVLA_FAKE_CHUNK_LOG)."""
@@ -7,10 +7,10 @@ import json
 import math
 import os
 import subprocess
-import sys
 import time
 from pathlib import Path
 
+import lerobot_robot_simvla_fake as fake  # benchmarks/, on sys.path by pyproject's pytest `pythonpath`
 import pytest
 import torch
 from conftest import BIN, make_config
@@ -18,29 +18,20 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 
 from lerobot_policy_simvla import SimVLAPolicy, make_simvla_pre_post_processors
 
-PLUGINS = Path(__file__).parent / "plugins"
+# the fake robot's folder on PYTHONPATH: lerobot-rollout finds the plugin by the dist-info there
+PLUGIN_PATH = Path(fake.__file__).resolve().parents[1]
 FPS, DURATION = 20, 3.0  # 60 control ticks
 BOUND_S = 150  # the whole lerobot-rollout process, imports and policy loading included
 ACTION_MEAN, ACTION_STD = 1.0, 0.01  # delivered actions land near 1.0: rollout ran the postprocessor
 EXECUTION_HORIZON = 8
 
 
-def fake_robot(tmp_path: Path):
-    if str(PLUGINS) not in sys.path:
-        sys.path.insert(0, str(PLUGINS))
-    from lerobot_robot_simvla_fake import SimVLAFakeRobot, SimVLAFakeRobotConfig
-
-    return SimVLAFakeRobot(SimVLAFakeRobotConfig(calibration_dir=tmp_path / "calibration"))
-
-
 @pytest.fixture(scope="module")
 def robot_checkpoint(tiny_smolvlm, tmp_path_factory):
     """A SimVLA whose input/output features are what lerobot-rollout derives from simvla_fake."""
     tmp = tmp_path_factory.mktemp("rollout_ckpt")
-    robot = fake_robot(tmp)  # puts tests/plugins on sys.path
-    from lerobot_robot_simvla_fake import policy_features
-
-    inputs, outputs = policy_features(robot)
+    robot = fake.SimVLAFakeRobot(fake.SimVLAFakeRobotConfig(calibration_dir=tmp / "calibration"))
+    inputs, outputs = fake.policy_features(robot)
     action_dim = len(robot.action_features)
     config = make_config(tiny_smolvlm, input_features=inputs, output_features=outputs)
     assert config.input_features["observation.images.front"].shape == (3, 48, 64)
@@ -67,7 +58,7 @@ def read_jsonl(path: Path) -> list[dict]:
 
 def rollout_command(checkpoint: Path, tmp_path: Path, duration: float, *flags: str) -> dict:
     """subprocess keyword arguments for lerobot-rollout on the fake robot, logging to tmp_path."""
-    pythonpath = os.pathsep.join(p for p in (str(PLUGINS), os.environ.get("PYTHONPATH")) if p)
+    pythonpath = os.pathsep.join(p for p in (str(PLUGIN_PATH), os.environ.get("PYTHONPATH")) if p)
     chunks = tmp_path / "chunks.jsonl"
     args = [
         str(BIN / "lerobot-rollout"),

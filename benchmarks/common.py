@@ -1,0 +1,250 @@
+"""Shared fixtures of the benchmarks: the rows, the offline assets, each policy built at real size with random
+weights, the observation they all get, their bf16 switches, the RSS watchdog of the worker processes, the
+machine line. Imports no other module of benchmarks/."""
+
+import contextlib
+import json
+import os
+import platform
+import resource
+import threading
+import time
+from pathlib import Path
+
+import torch
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+
+TASK = "put the black bowl on the plate"
+CAMERAS = ("observation.images.image", "observation.images.image2")
+IMAGE_SIZE, STATE_DIM, ACTION_DIM, TRAIN_BATCH = 384, 8, 7, 8
+
+# The SimVLA rows: label → config overrides. SmolVLA and X-VLA (BASELINES) use their LeRobot defaults.
+SIMVLA_VARIANTS = {
+    "SimVLA-S": dict(head_size="small"),
+    "SimVLA-S prefix-cache": dict(head_size="small", context_attends_actions=False),
+    "SimVLA-L": dict(head_size="large"),
+    "SimVLA-L prefix-cache": dict(head_size="large", context_attends_actions=False),
+    "SimVLA-S compiled": dict(head_size="small", compile_model=True),  # VLM encode + velocity, inductor
+    "SimVLA-L compiled": dict(head_size="large", compile_model=True),
+    "SimVLA-S cuda-graph": dict(head_size="small", cuda_graph=True),  # --device cuda only
+    "SimVLA-L cuda-graph": dict(head_size="large", cuda_graph=True),
+}
+CUDA_ONLY = {lb for lb, overrides in SIMVLA_VARIANTS.items() if overrides.get("cuda_graph")}
+# A graph replay or compiled kernels dispatch no aten ops for the FLOP counter: those rows use the model.
+NOT_COUNTED = CUDA_ONLY | {lb for lb, overrides in SIMVLA_VARIANTS.items() if overrides.get("compile_model")}
+BASELINES = ("SmolVLA", "X-VLA")
+# Training-memory options (`--memory-options`), each a set of SimVLA config overrides; same math.
+MEMORY_OPTIONS = {
+    "checkpointing": dict(gradient_checkpointing=True),
+    "fused AdamW": dict(optimizer_fused=True),
+}
+PAPER_DEFAULT = "SimVLA-L"  # the config's defaults: large head (T6)
+# Each family's bf16 inference mode (`build_policy(bf16=True)`); SmolVLA has no switch.
+BF16_MODE = {
+    "SimVLA": "weights cast to bf16 once, at build (inference_bf16)",
+    "SmolVLA": "VLM + expert cast to bf16",
+    "X-VLA": "weights cast (dtype=bfloat16)",
+}
+
+
+def build_assets(root: Path) -> dict[str, Path]:
+    from transformers import SmolVLMConfig, SmolVLMImageProcessor, SmolVLMProcessor, SmolVLMVideoProcessor
+    from transformers.models.smolvlm.processing_smolvlm import DEFAULT_CHAT_TEMPLATE
+
+    from lerobot_policy_simvla.tools import offline_vlm as ov
+
+    image_tokens = ["<global-img>", "<fake_token_around_image>", "<image>", "<end_of_utterance>"]
+    smol_tok = ov.byte_tokenizer(
+        ["<|endoftext|>", "<|im_start|>", "<|im_end|>"],
+        image_tokens,
+        bos_token="<|im_start|>",
+        eos_token="<end_of_utterance>",
+        pad_token="<|im_end|>",
+        unk_token="<|endoftext|>",
+        extra_special_tokens={
+            "global_image_token": "<global-img>",
+            "fake_image_token": "<fake_token_around_image>",
+            "image_token": "<image>",
+            "end_of_utterance_token": "<end_of_utterance>",
+        },
+    )
+    image_id = smol_tok.convert_tokens_to_ids("<image>")
+    dirs = {
+        "simvla_vlm": root / "smolvlm_500m",
+        "smolvla_vlm": root / "smolvlm2_500m",
+        "xvla_tok": root / "bart_tok",
+    }
+    # SimVLA's default backbone, SmolVLM-500M-Instruct (Idefics3).
+    ov.smolvlm_500m_config().save_pretrained(dirs["simvla_vlm"])
+    smol_tok.save_pretrained(dirs["simvla_vlm"])
+    # SmolVLA's default backbone, SmolVLM2-500M-Video-Instruct: the same architecture as model_type smolvlm.
+    # SmolVLA reads config + processor from vlm_model_name even with load_vlm_weights=False.
+    SmolVLMConfig(
+        text_config=dict(ov.SMOLVLM_500M_TEXT),
+        vision_config=dict(ov.SMOLVLM_500M_VISION),
+        scale_factor=4,
+        image_token_id=image_id,
+        tie_word_embeddings=False,
+        pad_token_id=2,
+    ).save_pretrained(dirs["smolvla_vlm"])
+    image_processor = SmolVLMImageProcessor(
+        do_image_splitting=False, size={"longest_edge": 512}, max_image_size={"longest_edge": 512}
+    )
+    SmolVLMProcessor(
+        image_processor=image_processor,
+        tokenizer=smol_tok,
+        video_processor=SmolVLMVideoProcessor(),
+        image_seq_len=64,
+        chat_template=DEFAULT_CHAT_TEMPLATE,
+    ).save_pretrained(dirs["smolvla_vlm"])
+    ov.byte_tokenizer(
+        ["<s>", "<pad>", "</s>", "<unk>"],
+        ["<image>"],
+        bos_token="<s>",
+        eos_token="</s>",
+        pad_token="<pad>",
+        unk_token="<unk>",
+    ).save_pretrained(dirs["xvla_tok"])
+    return dirs
+
+
+def _features():
+    from lerobot.configs import FeatureType, PolicyFeature
+
+    inputs = {k: PolicyFeature(type=FeatureType.VISUAL, shape=(3, IMAGE_SIZE, IMAGE_SIZE)) for k in CAMERAS}
+    inputs["observation.state"] = PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,))
+    return inputs, {"action": PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))}
+
+
+def _dummy_stats():
+    ones, zeros = torch.ones, torch.zeros
+    lows, highs = ("min", "q01", "q10"), ("max", "q99", "q90")
+
+    def vec(d):
+        return {"mean": zeros(d), "std": ones(d)} | {k: -ones(d) for k in lows} | {k: ones(d) for k in highs}
+
+    stats = {"observation.state": vec(STATE_DIM), "action": vec(ACTION_DIM)}
+    for k in CAMERAS:
+        stats[k] = {
+            "mean": torch.full((3, 1, 1), 0.5),
+            "std": torch.full((3, 1, 1), 0.25),
+            "min": zeros(3, 1, 1),
+            "max": ones(3, 1, 1),
+        }
+    return stats
+
+
+def raw_observation(batch: int, chunk: int | None = None, seed: int = 0) -> dict:
+    """What the policy preprocessor receives: float images in [0, 1], state, task; plus actions for
+    training."""
+    g = torch.Generator().manual_seed(seed)
+    obs = {k: torch.rand(batch, 3, IMAGE_SIZE, IMAGE_SIZE, generator=g) for k in CAMERAS}
+    obs["observation.state"] = torch.randn(batch, STATE_DIM, generator=g)
+    obs["task"] = [TASK] * batch
+    if chunk is not None:
+        obs["action"] = torch.rand(batch, chunk, ACTION_DIM, generator=g)  # in [0, 1], as X-VLA's BCE wants
+        obs["action_is_pad"] = torch.zeros(batch, chunk, dtype=torch.bool)
+    return obs
+
+
+def build_policy(label: str, device: str, assets: dict[str, Path], options=(), bf16: bool = False):
+    """(policy, preprocessor) for a row label, random weights, in eval mode on `device`; `options` are
+    MEMORY_OPTIONS names (SimVLA only); `bf16`: the policy's own bf16 mode (BF16_MODE)."""
+    from lerobot.policies.factory import make_pre_post_processors
+
+    inputs, outputs = _features()
+    kw = dict(device=device, input_features=inputs, output_features=outputs)
+    if label in SIMVLA_VARIANTS:
+        from lerobot_policy_simvla import SimVLAConfig, SimVLAPolicy
+
+        overrides = {k: v for name in options for k, v in MEMORY_OPTIONS[name].items()}
+        cfg = SimVLAConfig(
+            vlm_model_name=str(assets["simvla_vlm"]),
+            load_vlm_weights=False,
+            **kw,
+            **SIMVLA_VARIANTS[label],
+            **overrides,
+            inference_bf16=bf16,
+        )
+        policy = SimVLAPolicy(cfg)
+    elif label == "SmolVLA":
+        from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+        from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+        cfg = SmolVLAConfig(vlm_model_name=str(assets["smolvla_vlm"]), load_vlm_weights=False, **kw)
+        policy = SmolVLAPolicy(cfg)
+        if bf16:
+            policy.model.vlm_with_expert.to(torch.bfloat16)
+    elif label == "X-VLA":
+        from lerobot.policies.xvla.configuration_xvla import XVLAConfig
+        from lerobot.policies.xvla.modeling_xvla import XVLAPolicy
+
+        from lerobot_policy_simvla.tools.offline_vlm import florence2_config
+
+        cfg = XVLAConfig(
+            florence_config=florence2_config("large").to_dict(),
+            tokenizer_name=str(assets["xvla_tok"]),
+            dtype="bfloat16" if bf16 else "float32",
+            **kw,
+        )
+        policy = XVLAPolicy(cfg)
+    else:
+        raise ValueError(label)
+    policy.to(device).eval()
+    pre, _ = make_pre_post_processors(cfg, dataset_stats=_dummy_stats())
+    return policy, pre
+
+
+def n_params(module, trainable_only=False) -> int:
+    return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
+
+
+def sync(device):
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def rss_gb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**30
+
+
+def peak_rss_gb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
+
+
+def watch_rss(cap_gb: float, res: dict, out: Path) -> None:
+    """A worker process stops itself (exit 3, `res` written to `out` as OOM) once its RSS passes `cap_gb`,
+    rather than let the kernel's OOM killer pick a neighbour's process. `res["phase"]` says where it was."""
+
+    def watch():
+        while rss_gb() <= cap_gb:
+            time.sleep(0.05)
+        detail = f"RSS > {cap_gb:.1f} GB cap during {res['phase']}"
+        out.write_text(json.dumps(res | {"status": "OOM", "detail": detail}))
+        os._exit(3)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
+def machine_info(device) -> dict:
+    info = {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "cpu": platform.processor(),
+        "cores": os.cpu_count(),
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+        "load_avg_start": os.getloadavg(),
+    }
+    with contextlib.suppress(OSError), open("/proc/cpuinfo") as f:
+        info["cpu"] = next(
+            (ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), info["cpu"]
+        )
+    with contextlib.suppress(OSError):
+        info["mem_total_gb"] = round(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30, 1)
+    if device.startswith("cuda"):
+        info["gpu"] = torch.cuda.get_device_name()
+    return info

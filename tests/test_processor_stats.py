@@ -1,0 +1,218 @@
+"""Saved normalisation stats are checked wherever the processors load (issue 22, item 7).
+
+The (un)normalizer SimVLA saves keeps its stats in the pipeline JSON and checks them each time it is built,
+so LeRobot's own loaders (`make_pre_post_processors(pretrained_path=...)`, `PolicyProcessorPipeline.
+from_pretrained`, lerobot-train's fine-tuning overrides) refuse broken stats, naming the file. Checkpoints
+saved before that hold LeRobot's steps and a safetensors stats file: they load as before and are checked by
+`check_saved_processors` when the policy loads. Real LeRobot pipelines, saved to and loaded from disk.
+"""
+
+import json
+import math
+import shutil
+import subprocess
+import sys
+
+import pytest
+import torch
+from conftest import make_config
+from lerobot.policies.factory import make_pre_post_processors
+from lerobot.processor import (
+    NormalizerProcessorStep,
+    PolicyProcessorPipeline,
+    make_default_pre_post_processors,
+)
+from safetensors.torch import load_file, save_file
+
+from lerobot_policy_simvla.processor_simvla import (
+    FIX_SAVED_STATS,
+    check_saved_processors,
+    make_simvla_pre_post_processors,
+)
+
+PRE, POST = "policy_preprocessor.json", "policy_postprocessor.json"
+EPS = 1e-3  # not LeRobot's default, so a step that lost it would show
+g = torch.Generator().manual_seed(0)
+STATS = {  # float32 values with all mantissa bits in use: the JSON round trip must keep each bit
+    "observation.state": {"mean": torch.randn(8, generator=g), "std": torch.rand(8, generator=g) + 0.1},
+    "action": {"mean": torch.randn(7, generator=g), "std": torch.rand(7, generator=g) + 0.1},
+}
+
+
+@pytest.fixture(scope="module")
+def config():
+    return make_config("unused-vlm", normalization_eps=EPS)  # processors never touch the VLM
+
+
+def _save(pipelines, path):
+    for pipeline in pipelines:
+        pipeline.save_pretrained(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def saved(config, tmp_path_factory):
+    return _save(make_simvla_pre_post_processors(config, STATS), tmp_path_factory.mktemp("pp"))
+
+
+def _batch():
+    g = torch.Generator().manual_seed(1)
+    return {
+        "observation.state": 3 * torch.randn(2, 8, generator=g),
+        "action": torch.randn(2, 10, 7, generator=g),
+        "task": ["pick", "place"],
+    }
+
+
+def _stats_of(spec: dict) -> dict:
+    """The stats the checked (un)normalizer step of a loaded pipeline JSON keeps in its config."""
+    step = next(s for s in spec["steps"] if s.get("class", "").endswith("normalizer_processor"))
+    return step["config"]["stats"]
+
+
+def _edit(file, fn):
+    def edit(path):
+        spec = json.loads((path / file).read_text())
+        fn(_stats_of(spec))
+        (path / file).write_text(json.dumps(spec))
+
+    return edit
+
+
+def _set(key, **values):
+    return lambda stats: stats[key].update(values)
+
+
+CASES = {  # file edited, edit, what the message says (after the file's name)
+    "zero state std": (PRE, _set("observation.state", std=[0.0] * 8), "zero spread in dims"),
+    "NaN action stats": (POST, _set("action", std=[math.nan] * 7), "NaN or inf: " + FIX_SAVED_STATS),
+    "missing state stats": (PRE, lambda s: s.pop("observation.state"), r"'observation.state' \(MEAN_STD\)"),
+    "missing action stats": (POST, lambda s: s.pop("action"), r"for 'action' \(MEAN_STD\) are missing"),
+    "1-element mean": (POST, _set("action", mean=[0.0]), r"shape \(1,\), the feature has \(7,\): re-save"),
+    "wrong dimension": (PRE, _set("action", mean=[0.0] * 6, std=[1.0] * 6), r"shape \(6,\), the feature"),
+}
+
+
+def _broken(saved, tmp_path, case):
+    file, fn, message = CASES[case]
+    path = tmp_path / "broken"
+    shutil.copytree(saved, path)
+    _edit(file, fn)(path)
+    return path, file, f"{file}: .*{message}"
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_make_pre_post_processors_refuses_broken_saved_stats(config, saved, tmp_path, case):
+    path, _, message = _broken(saved, tmp_path, case)
+    with pytest.raises(ValueError, match=message):
+        make_pre_post_processors(config, pretrained_path=str(path))
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_pipeline_from_pretrained_refuses_broken_saved_stats(saved, tmp_path, case):
+    path, file, message = _broken(saved, tmp_path, case)
+    with pytest.raises(ValueError, match=message):
+        PolicyProcessorPipeline.from_pretrained(path, config_filename=file)
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_a_resume_with_lerobot_trains_overrides_refuses_broken_saved_stats(config, saved, tmp_path, case):
+    """lerobot-train --resume overrides features and norm_map, not the stats: the saved ones are used."""
+    path, file, message = _broken(saved, tmp_path, case)
+    key = "normalizer_processor" if file == PRE else "unnormalizer_processor"
+    features = {**config.input_features, **config.output_features} if file == PRE else config.output_features
+    overrides = {key: {"features": features, "norm_map": config.normalization_mapping}}
+    with pytest.raises(ValueError, match=message):
+        PolicyProcessorPipeline.from_pretrained(path, config_filename=file, overrides=overrides)
+
+
+def test_loading_imports_the_checked_steps_without_the_plugin_imported_first(saved, tmp_path):
+    path, _, _ = _broken(saved, tmp_path, "zero state std")
+    script = (
+        "import sys\n"
+        "from lerobot.processor import PolicyProcessorPipeline\n"
+        "assert 'lerobot_policy_simvla' not in sys.modules\n"
+        f"PolicyProcessorPipeline.from_pretrained({str(path)!r}, config_filename={PRE!r})\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0 and "policy_preprocessor.json: stats for 'observation.state'" in proc.stderr
+
+
+def test_a_good_pipeline_round_trips_bit_identical_to_lerobots_steps(config, saved):
+    """Loaded from disk, the checked steps give LeRobot's own steps' outputs, at the config's eps, bit for
+    bit; no stats file is written (the stats are in the JSON)."""
+    assert sorted(p.name for p in saved.iterdir()) == [POST, PRE]
+    ref_pre, ref_post = make_default_pre_post_processors(config, STATS)
+    ref_pre.steps[3].eps = ref_post.steps[0].eps = EPS
+    built = make_simvla_pre_post_processors(config, STATS)
+    for pre, post in (built, make_pre_post_processors(config, pretrained_path=str(saved))):
+        assert pre.steps[3].eps == EPS
+        out, ref = pre(_batch()), ref_pre(_batch())
+        for key in ("observation.state", "action"):
+            assert torch.equal(out[key], ref[key]), key
+        actions = _batch()["action"]
+        assert torch.equal(post(actions), ref_post(actions))
+        for step in (pre.steps[3], post.steps[0]):
+            assert all(
+                torch.equal(step._tensor_stats[k][n], STATS[k][n])
+                for k in step._tensor_stats
+                for n in STATS[k]
+            )
+
+
+def test_an_int_state_normalises_as_the_same_values_in_float32(saved):
+    pre = PolicyProcessorPipeline.from_pretrained(saved, config_filename=PRE)
+    state = torch.arange(-8, 8).reshape(2, 8)
+    as_int = pre({"observation.state": state, "task": ["a", "b"]})["observation.state"]
+    as_float = pre({"observation.state": state.float(), "task": ["a", "b"]})["observation.state"]
+    assert as_int.dtype == torch.float32 and torch.equal(as_int, as_float)
+    # LeRobot's own step casts its stats to the input's dtype (the reason for the float32 path)
+    step = pre.steps[3]
+    lerobot_step = NormalizerProcessorStep(step.features, step.norm_map, stats=STATS, eps=EPS)
+    assert not torch.equal(lerobot_step._apply_transform(state, "observation.state", "STATE"), as_float)
+
+
+def test_stats_passed_as_an_override_are_applied_and_checked(config, saved):
+    """lerobot-train --policy.path (fine-tuning) passes the new dataset's stats under the steps' names."""
+    new = {k: {"mean": v["mean"] + 1, "std": v["std"] * 2} for k, v in STATS.items()}
+    pre = PolicyProcessorPipeline.from_pretrained(
+        saved, config_filename=PRE, overrides={"normalizer_processor": {"stats": new}}
+    )
+    post = PolicyProcessorPipeline.from_pretrained(
+        saved, config_filename=POST, overrides={"unnormalizer_processor": {"stats": new}}
+    )
+    state, action = _batch()["observation.state"], _batch()["action"]
+    s, a = new["observation.state"], new["action"]
+    assert torch.equal(pre(_batch())["observation.state"], (state - s["mean"]) / (s["std"] + EPS))
+    assert torch.equal(post.process_action(action), action * a["std"] + a["mean"])
+    bad = new | {"observation.state": {"mean": torch.zeros(8), "std": torch.zeros(8)}}
+    with pytest.raises(ValueError, match=f"{PRE}: stats for 'observation.state' have zero spread"):
+        PolicyProcessorPipeline.from_pretrained(
+            saved, config_filename=PRE, overrides={"normalizer_processor": {"stats": bad}}
+        )
+
+
+# --- checkpoints saved before the checked steps: LeRobot's steps and a safetensors stats file ------------
+LEGACY_STATE = "policy_preprocessor_step_3_normalizer_processor.safetensors"
+
+
+@pytest.fixture(scope="module")
+def legacy(config, tmp_path_factory):
+    path = _save(make_default_pre_post_processors(config, STATS), tmp_path_factory.mktemp("legacy"))
+    assert json.loads((path / PRE).read_text())["steps"][3]["registry_name"] == "normalizer_processor"
+    return path
+
+
+def test_a_legacy_checkpoint_still_loads_and_is_checked_by_check_saved_processors(config, legacy, tmp_path):
+    pre, post = make_pre_post_processors(config, pretrained_path=str(legacy))
+    assert type(pre.steps[3]) is NormalizerProcessorStep
+    assert torch.equal(
+        post(_batch()["action"]), _batch()["action"] * STATS["action"]["std"] + STATS["action"]["mean"]
+    )
+    check_saved_processors(legacy, config)
+    broken = tmp_path / "broken"
+    shutil.copytree(legacy, broken)
+    state = load_file(broken / LEGACY_STATE)
+    save_file(state | {"observation.state.std": torch.zeros(8)}, str(broken / LEGACY_STATE))
+    with pytest.raises(ValueError, match=f"{LEGACY_STATE}: stats for 'observation.state' have zero spread"):
+        check_saved_processors(broken, config)

@@ -79,7 +79,7 @@ def check_stats(
                 f"{where}stats for {key!r} have zero spread in dims {constant}: any eval value off the "
                 "training constant would be divided by ~eps. Drop those dims from the state, or use IDENTITY"
             )
-        if constant:
+        if constant and not source:  # said once, of the dataset: each checked step re-checks a saved copy
             # an action dim that never moved (e.g. a scripted expert's rotation): output as the constant
             logger.warning("constant action dims %s of %r: the policy outputs that constant", constant, key)
 

@@ -50,27 +50,11 @@ BF16_MODE = {
 
 
 def build_assets(root: Path) -> dict[str, Path]:
-    from transformers import SmolVLMConfig, SmolVLMImageProcessor, SmolVLMProcessor, SmolVLMVideoProcessor
-    from transformers.models.smolvlm.processing_smolvlm import DEFAULT_CHAT_TEMPLATE
+    from transformers import SmolVLMConfig
 
     from lerobot_policy_simvla.tools import offline_vlm as ov
 
-    image_tokens = ["<global-img>", "<fake_token_around_image>", "<image>", "<end_of_utterance>"]
-    smol_tok = ov.byte_tokenizer(
-        ["<|endoftext|>", "<|im_start|>", "<|im_end|>"],
-        image_tokens,
-        bos_token="<|im_start|>",
-        eos_token="<end_of_utterance>",
-        pad_token="<|im_end|>",
-        unk_token="<|endoftext|>",
-        extra_special_tokens={
-            "global_image_token": "<global-img>",
-            "fake_image_token": "<fake_token_around_image>",
-            "image_token": "<image>",
-            "end_of_utterance_token": "<end_of_utterance>",
-        },
-    )
-    image_id = smol_tok.convert_tokens_to_ids("<image>")
+    smol_tok = ov.smolvlm2_tokenizer()
     dirs = {
         "simvla_vlm": root / "smolvlm_500m",
         "smolvla_vlm": root / "smolvlm2_500m",
@@ -81,24 +65,10 @@ def build_assets(root: Path) -> dict[str, Path]:
     smol_tok.save_pretrained(dirs["simvla_vlm"])
     # SmolVLA's default backbone, SmolVLM2-500M-Video-Instruct: the same architecture as model_type smolvlm.
     # SmolVLA reads config + processor from vlm_model_name even with load_vlm_weights=False.
-    SmolVLMConfig(
-        text_config=dict(ov.SMOLVLM_500M_TEXT),
-        vision_config=dict(ov.SMOLVLM_500M_VISION),
-        scale_factor=4,
-        image_token_id=image_id,
-        tie_word_embeddings=False,
-        pad_token_id=2,
+    ov.smolvlm_500m_config(
+        SmolVLMConfig, image_token_id=smol_tok.convert_tokens_to_ids("<image>")
     ).save_pretrained(dirs["smolvla_vlm"])
-    image_processor = SmolVLMImageProcessor(
-        do_image_splitting=False, size={"longest_edge": 512}, max_image_size={"longest_edge": 512}
-    )
-    SmolVLMProcessor(
-        image_processor=image_processor,
-        tokenizer=smol_tok,
-        video_processor=SmolVLMVideoProcessor(),
-        image_seq_len=64,
-        chat_template=DEFAULT_CHAT_TEMPLATE,
-    ).save_pretrained(dirs["smolvla_vlm"])
+    ov.smolvlm2_processor(smol_tok, 512, image_seq_len=64).save_pretrained(dirs["smolvla_vlm"])
     ov.byte_tokenizer(
         ["<s>", "<pad>", "</s>", "<unk>"],
         ["<image>"],

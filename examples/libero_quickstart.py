@@ -16,49 +16,24 @@ Without internet the VLM is a random-init SmolVLM of the real architecture at ti
 import argparse
 import json
 import os
-import subprocess
-import sys
 import time
 from pathlib import Path
 
-BIN = Path(sys.executable).parent
+from lerobot_policy_simvla.dataset_tools.libero.experiment import (
+    BIN,
+    eval_command,
+    record_command,
+    run_cli,
+    small_simvla_flags,
+    untrained_copy,
+)
+
 IMAGE = 128  # camera resolution for recording and eval: rendering dominates the wall time on a CPU
 
 
 def stage(name: str):
     print(f"\n=== {name} ===", flush=True)
     return time.monotonic()
-
-
-def run(cmd: list[str], log: Path) -> None:
-    """Run a lerobot CLI, streaming its progress lines, keeping the full log."""
-    print("$", " ".join(cmd), flush=True)
-    with open(log, "w") as f:
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        for line in proc.stdout:
-            f.write(line)
-            if "step:" in line or "pc_success" in line or line.startswith("[record]"):
-                print("  " + line.rstrip()[-160:], flush=True)
-    if proc.wait():
-        tail = "".join(log.read_text().splitlines(keepends=True)[-30:])
-        sys.exit(f"{tail}\n{cmd[0]} failed (exit {proc.returncode}); full log: {log}")
-
-
-def untrained_copy(trained: Path, dst: Path) -> Path:
-    """The trained checkpoint (config, vlm/, processors with the same stats) with freshly initialised weights:
-    the baseline that shows what training added. The VLM starts as `--vlm` gives it (random here, or the
-    pretrained weights with --load-vlm-weights)."""
-    import shutil
-
-    import torch
-
-    from lerobot_policy_simvla import SimVLAPolicy
-    from lerobot_policy_simvla.checkpoint import load_config
-
-    shutil.copytree(trained, dst, dirs_exist_ok=True)
-    torch.manual_seed(0)
-    SimVLAPolicy(load_config(trained)).save_pretrained(dst)
-    return dst
 
 
 def main(argv=None) -> dict:
@@ -95,21 +70,10 @@ def main(argv=None) -> dict:
     t = stage(f"1/4 record {args.episodes} scripted demos (libero_spatial task 0)")
     dataset = out / "dataset"
     if not (dataset / "meta" / "info.json").exists():
-        # in its own process, so the simulator's threads end with it; demos start after the init states
-        # lerobot-eval uses (episode i -> init state i), so the eval starts are unseen
-        run(
-            [
-                sys.executable,
-                "-m",
-                "lerobot_policy_simvla.dataset_tools.libero.record",
-                f"--root={dataset}",
-                f"--episodes={args.episodes}",
-                f"--height={IMAGE}",
-                f"--width={IMAGE}",
-                "--images",
-                f"--max-failures={args.episodes}",
-                f"--first-init-state={args.eval_episodes}",
-            ],
+        run_cli(
+            record_command(
+                dataset, args.episodes, [0], IMAGE, args.eval_episodes, report=out / "record_attempts.json"
+            ),
             out / "record.log",
         )
     else:
@@ -120,21 +84,13 @@ def main(argv=None) -> dict:
     vlm = args.vlm or str(build_tiny_smolvlm(out / "tiny_vlm"))
     train = out / "train"
     if not (train / "checkpoints" / "last").exists():
-        run(
+        run_cli(
             [
                 str(BIN / "lerobot-train"),
-                "--policy.type=simvla",
+                *small_simvla_flags(vlm, args.load_vlm_weights),
                 f"--dataset.repo_id={DEFAULT_REPO_ID}",
                 f"--dataset.root={dataset}",
                 "--dataset.video_backend=pyav",
-                f"--policy.vlm_model_name={vlm}",
-                f"--policy.load_vlm_weights={str(args.load_vlm_weights).lower()}",
-                # a small head, small images and a higher LR so that it trains on a CPU in minutes
-                *([] if args.load_vlm_weights else ["--policy.image_size=64"]),
-                "--policy.head_hidden_size=256",
-                "--policy.head_depth=4",
-                "--policy.head_num_heads=4",
-                "--policy.optimizer_lr=1e-3",
                 "--policy.device=cpu",
                 "--policy.push_to_hub=false",
                 f"--steps={args.steps}",
@@ -156,22 +112,8 @@ def main(argv=None) -> dict:
     for i, (name, checkpoint) in enumerate([("trained", trained), ("untrained", untrained)]):
         t = stage(f"{3 + i}/4 evaluate the {name} policy with lerobot-eval ({args.eval_episodes} episodes)")
         evaluation = out / ("eval" if name == "trained" else "eval_untrained")
-        run(
-            [
-                str(BIN / "lerobot-eval"),
-                f"--policy.path={checkpoint}",
-                "--env.type=libero",
-                "--env.task=libero_spatial",
-                "--env.task_ids=[0]",
-                f"--env.observation_height={IMAGE}",
-                f"--env.observation_width={IMAGE}",
-                f"--env.episode_length={args.episode_length}",
-                f"--eval.n_episodes={args.eval_episodes}",
-                "--eval.batch_size=1",
-                "--eval.use_async_envs=false",
-                "--seed=1000",  # the same episodes (init states and noise) for both policies
-                f"--output_dir={evaluation}",
-            ],
+        run_cli(
+            eval_command(checkpoint, [0], IMAGE, args.eval_episodes, args.episode_length, evaluation),
             out / f"eval_{name}.log",
         )
         times[f"eval_{name}_s"] = round(time.monotonic() - t)

@@ -176,7 +176,7 @@ def test_recorded_demos_read_back(demos):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root, stdout = demos
-    attempts = [line for line in stdout.splitlines() if line.startswith("[record] attempt")]
+    attempts = [line for line in stdout.splitlines() if line.startswith("[record] task 0 attempt")]
     assert len(attempts) == 2 and all(": success in " in line for line in attempts), stdout
 
     dataset = LeRobotDataset(REPO_ID, root=root)

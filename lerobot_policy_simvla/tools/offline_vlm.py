@@ -10,7 +10,7 @@ import argparse
 from pathlib import Path
 
 from tokenizers import AddedToken, Tokenizer, decoders, models, pre_tokenizers
-from transformers import Florence2Config, Idefics3Config, PreTrainedTokenizerFast
+from transformers import Florence2Config, Idefics3Config, PreTrainedTokenizerFast, SmolVLMConfig
 
 # SmolVLM-500M-Instruct (Idefics3): SigLIP-B/16 vision, pixel-shuffle ×4 connector, SmolLM2-360M text.
 SMOLVLM_500M_TEXT = dict(
@@ -45,23 +45,29 @@ SMOLVLM_IMAGE_TOKEN_ID = 49190
 
 _SMOL_SPECIAL = ["<|endoftext|>", "<|im_start|>", "<|im_end|>"]  # ids 0, 1, 2 as in SmolLM2
 _BART_SPECIAL = ["<s>", "<pad>", "</s>", "<unk>"]  # ids 0..3 as in BART
+_SMOLVLM2_TOKEN_ROLES = {
+    "global_image_token": "<global-img>",
+    "fake_image_token": "<fake_token_around_image>",
+    "image_token": "<image>",
+    "end_of_utterance_token": "<end_of_utterance>",
+}
 
 
-def smolvlm_500m_config(**overrides) -> Idefics3Config:
-    return Idefics3Config(
-        text_config=dict(SMOLVLM_500M_TEXT),
-        vision_config=dict(SMOLVLM_500M_VISION),
-        scale_factor=4,
-        image_token_id=SMOLVLM_IMAGE_TOKEN_ID,
-        tie_word_embeddings=False,
-        pad_token_id=2,
-        **overrides,
+def smolvlm_500m_config(config_class=Idefics3Config, **overrides) -> Idefics3Config:
+    """SmolVLM-500M's dimensions; `config_class=SmolVLMConfig` gives SmolVLA's backbone family (SmolVLM2)."""
+    defaults = dict(
+        scale_factor=4, image_token_id=SMOLVLM_IMAGE_TOKEN_ID, tie_word_embeddings=False, pad_token_id=2
+    )
+    return config_class(
+        text_config=dict(SMOLVLM_500M_TEXT), vision_config=dict(SMOLVLM_500M_VISION), **(defaults | overrides)
     )
 
 
-def tiny_smolvlm_config(vocab_size: int, image_token_id: int, image_size: int = 64) -> Idefics3Config:
+def tiny_smolvlm_config(
+    vocab_size: int, image_token_id: int, image_size: int = 64, config_class=Idefics3Config
+) -> Idefics3Config:
     """Same classes as SmolVLM-500M, tiny dims: patch 8 × pixel-shuffle 2 = a 16 px grid."""
-    return Idefics3Config(
+    return config_class(
         text_config=dict(
             model_type="llama",
             vocab_size=vocab_size,
@@ -209,6 +215,48 @@ def build_tiny_smolvlm(out_dir: str | Path, seed: int = 0) -> Path:
     AutoModelForImageTextToText.from_config(config).save_pretrained(out_dir)
     tok.save_pretrained(out_dir)
     return out_dir
+
+
+def smolvlm2_tokenizer() -> PreTrainedTokenizerFast:
+    """SmolVLM2's special tokens with their roles: SmolVLA reads the fake and global image token ids off its
+    tokenizer."""
+    return byte_tokenizer(
+        _SMOL_SPECIAL,
+        list(_SMOLVLM2_TOKEN_ROLES.values()),
+        bos_token="<|im_start|>",
+        eos_token="<end_of_utterance>",
+        pad_token="<|im_end|>",
+        unk_token="<|endoftext|>",
+        extra_special_tokens=_SMOLVLM2_TOKEN_ROLES,
+    )
+
+
+def smolvlm2_processor(tokenizer: PreTrainedTokenizerFast, image_size: int, image_seq_len: int):
+    """The processor SmolVLA loads from its `vlm_model_name` (one image tile of `image_size` px)."""
+    from transformers import SmolVLMImageProcessor, SmolVLMProcessor, SmolVLMVideoProcessor
+    from transformers.models.smolvlm.processing_smolvlm import DEFAULT_CHAT_TEMPLATE
+
+    size = {"longest_edge": image_size}
+    return SmolVLMProcessor(
+        image_processor=SmolVLMImageProcessor(do_image_splitting=False, size=size, max_image_size=size),
+        tokenizer=tokenizer,
+        video_processor=SmolVLMVideoProcessor(),
+        image_seq_len=image_seq_len,
+        chat_template=DEFAULT_CHAT_TEMPLATE,
+    )
+
+
+def build_tiny_smolvlm2(out_dir: str | Path) -> Path:
+    """SmolVLA's backbone family (SmolVLM2: config and processor, no weights) at the tiny SmolVLM's
+    dimensions: SmolVLA builds it with random weights (`load_vlm_weights=False`)."""
+    tok = smolvlm2_tokenizer()
+    config = tiny_smolvlm_config(
+        _round_vocab(len(tok)), tok.convert_tokens_to_ids("<image>"), config_class=SmolVLMConfig
+    )
+    config.save_pretrained(out_dir)
+    grid = config.vision_config.image_size // config.vision_config.patch_size // config.scale_factor
+    smolvlm2_processor(tok, config.vision_config.image_size, image_seq_len=grid**2).save_pretrained(out_dir)
+    return Path(out_dir)
 
 
 def build_tiny_florence2(out_dir: str | Path, seed: int = 0) -> Path:

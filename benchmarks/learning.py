@@ -1,0 +1,378 @@
+"""Learning, head to head: SimVLA, SmolVLA and ACT on the same scripted multi-task LIBERO data and budget.
+
+    python benchmarks/learning.py                  # the default run (see docs/learning.md for its time here)
+    python benchmarks/learning.py --quick          # every stage at toy size (the CI test)
+
+Stages, each cached in --out so that a run that stops resumes where it stopped:
+1. record scripted demos of `--tasks` (libero_spatial) through LeRobot's own LIBERO env; the expert's own
+   success rate per task, and whether the first frame alone tells the tasks apart;
+2. train SimVLA (the quick-start's small configuration), SmolVLA (LeRobot's `smolvla` on a random-init
+   SmolVLM of the same tiny architecture and image size, its VLM trained) and ACT (LeRobot's `act`,
+   no pretrained backbone) with the real `lerobot-train`, fp32, the same steps and batch size;
+3. evaluate each, and the untrained SimVLA as the floor, with the real `lerobot-eval` on init states the
+   demos did not use: the same episodes for every policy;
+4. time one training step and one chunk of each policy, alone on the machine;
+5. the table (success per task and overall with 95 % Wilson intervals, final loss, times, trainable
+   parameters), printed and written to results.json, computed from the stages' outputs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import shutil
+import statistics
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+from lerobot_policy_simvla.dataset_tools.libero.experiment import (
+    BIN,
+    SUITE,
+    eval_command,
+    record_command,
+    run_cli,
+    small_simvla_flags,
+    untrained_copy,
+)
+
+REPO_ID = "local/libero_spatial_scripted"
+POLICIES = ("SimVLA", "SmolVLA", "ACT")
+FLOOR = "SimVLA untrained"
+# episode_length: lerobot-eval's step budget (LeRobot's libero_spatial default: 280); record_steps: the
+# scripted expert's per attempt (it needs about 90-110 steps)
+DEFAULT = dict(
+    tasks="0,1,2,8",
+    demos=10,
+    steps=1000,
+    batch_size=8,
+    eval_episodes=10,
+    episode_length=160,
+    record_steps=160,
+    image=64,
+)
+QUICK = DEFAULT | dict(tasks="0,1", demos=1, steps=4, batch_size=2, eval_episodes=1, episode_length=8)
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval of a success rate: honest at small n and at 0 or n successes."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def train_flags(policy: str, vlm: Path, smolvla_vlm: Path, image: int) -> list[str]:
+    """Each policy's own configuration; only the data, steps, batch, image size and precision are shared."""
+    if policy == "SimVLA":
+        return [*small_simvla_flags(str(vlm)), "--policy.dtype=float32"]
+    if policy == "SmolVLA":
+        return [
+            "--policy.type=smolvla",
+            f"--policy.vlm_model_name={smolvla_vlm}",
+            "--policy.load_vlm_weights=false",
+            "--policy.freeze_vision_encoder=false",  # frozen random features are no baseline
+            "--policy.train_expert_only=false",
+            f"--policy.resize_imgs_with_padding=[{image},{image}]",
+        ]
+    return ["--policy.type=act", "--policy.pretrained_backbone_weights=null"]  # no download here
+
+
+def layout_identifies_task(dataset: Path) -> dict:
+    """Leave-one-out nearest neighbour on the first frame of each demo: 1.0 means the scene layout alone
+    names the task, so a policy without language (ACT) can still solve every task."""
+    import numpy as np
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset(REPO_ID, root=dataset)
+    firsts, tasks = [], []
+    for ep in range(ds.num_episodes):
+        frame = ds[int(ds.meta.episodes[ep]["dataset_from_index"])]
+        firsts.append(frame["observation.images.image"].flatten().numpy())
+        tasks.append(frame["task"])
+    x = np.stack(firsts)
+    d = ((x[:, None] - x[None]) ** 2).sum(-1)
+    np.fill_diagonal(d, np.inf)
+    hits = [tasks[i] == tasks[int(d[i].argmin())] for i in range(len(tasks))]
+    return {"first_frame_1nn_accuracy": sum(hits) / len(hits), "demos": len(hits)}
+
+
+def last_loss(train_log: Path) -> float:
+    """The loss of lerobot-train's last logged step (the mean over its last log interval)."""
+    losses = re.findall(r"\bloss:([0-9.]+)", train_log.read_text())  # not l1_loss, kld_loss
+    if not losses:
+        raise RuntimeError(f"{train_log} logs no loss: did lerobot-train run?")
+    return float(losses[-1])
+
+
+def time_policy(checkpoint: Path, dataset: Path, batch_size: int, repeats: int) -> dict:
+    """Median time of one training step (forward, backward, optimizer) at `batch_size` and of one chunk
+    (`predict_action_chunk`, batch 1), plus the trainable parameter count, on the loaded checkpoint."""
+    import torch
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    cfg = PreTrainedConfig.from_pretrained(checkpoint)
+    cfg.pretrained_path = checkpoint
+    policy = get_policy_class(cfg.type).from_pretrained(checkpoint, config=cfg)
+    preprocess, _ = make_pre_post_processors(cfg, pretrained_path=checkpoint)
+    meta = LeRobotDatasetMetadata(REPO_ID, root=dataset)
+    ds = LeRobotDataset(REPO_ID, root=dataset, delta_timestamps=resolve_delta_timestamps(cfg, meta))
+    loader = iter(torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=True, drop_last=True))
+    optimizer = cfg.get_optimizer_preset().build(policy.get_optim_params())
+
+    def train_step():
+        loss, _ = policy.forward(preprocess(next(loader)))
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad()
+
+    policy.train()
+    step_s = _median_seconds(train_step, repeats)
+    policy.eval()
+    frame = ds[0]
+    observation = preprocess(
+        {k: v for k, v in frame.items() if k.startswith("observation.")} | {"task": frame["task"]}
+    )
+    with torch.inference_mode():
+        chunk_s = _median_seconds(lambda: policy.predict_action_chunk(observation), repeats)
+    return {
+        "train_step_s": step_s,
+        "chunk_s": chunk_s,
+        "action_s": chunk_s / cfg.n_action_steps,  # a chunk is computed once per n_action_steps actions
+        "n_action_steps": cfg.n_action_steps,
+        "chunk_size": cfg.chunk_size,
+        "trainable_params": sum(p.numel() for p in policy.parameters() if p.requires_grad),
+    }
+
+
+def wait_until_quiet(limit_s: float, load: float = 0.6) -> float:
+    """Timings mean nothing while another job shares the cores: wait up to `limit_s` for the 1-minute load
+    average to fall below `load`; returns the load average it starts at."""
+    deadline = time.monotonic() + limit_s
+    while os.getloadavg()[0] > load and time.monotonic() < deadline:
+        print(f"waiting for a quiet machine (load average {os.getloadavg()[0]:.2f})", flush=True)
+        time.sleep(20)
+    return os.getloadavg()[0]
+
+
+def _median_seconds(fn, repeats: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def table(results: dict) -> str:
+    tasks = results["tasks"]
+    head = ["policy", *(f"task {t}" for t in tasks), "overall (95 % CI)", "final loss", "train s/step",
+            "chunk s", "ms/action", "trainable params"]  # fmt: skip
+    rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, r in results["policies"].items():
+        per_task = [f"{s}/{n}" for s, n in (r["per_task"][str(t)] for t in tasks)]
+        lo, hi = r["overall_ci95"]
+        timing = r.get("timing")
+        rows.append(
+            "| "
+            + " | ".join(
+                [
+                    name,
+                    *per_task,
+                    f"{100 * r['overall']:.0f} % ({100 * lo:.0f}–{100 * hi:.0f})",
+                    f"{r['final_loss']:.3f}" if r.get("final_loss") is not None else "–",
+                    f"{timing['train_step_s']:.2f}" if timing else "–",
+                    f"{timing['chunk_s']:.3f}" if timing else "–",
+                    f"{1000 * timing['action_s']:.1f}" if timing else "–",
+                    f"{timing['trainable_params'] / 1e6:.2f} M" if timing else "–",
+                ]
+            )
+            + " |"
+        )
+    return "\n".join(rows)
+
+
+def successes(eval_info: Path) -> dict[str, tuple[int, int]]:
+    """Task id → (successes, episodes), read from lerobot-eval's eval_info.json."""
+    info = json.loads(eval_info.read_text())
+    return {
+        str(t["task_id"]): (sum(t["metrics"]["successes"]), len(t["metrics"]["successes"]))
+        for t in info["per_task"]
+    }
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", type=Path, default=Path("outputs/learning"))
+    p.add_argument("--quick", action="store_true", help="every stage at toy size (a smoke test)")
+    for key, value in DEFAULT.items():
+        p.add_argument(f"--{key.replace('_', '-')}", type=type(value), default=None, help=f"default {value}")
+    p.add_argument("--jobs", type=int, default=2, help="evaluations run side by side (2 cores here)")
+    p.add_argument("--timing-repeats", type=int, default=10)
+    args = p.parse_args(argv)
+    size = {
+        k: getattr(args, k) if getattr(args, k) is not None else v
+        for k, v in (QUICK if args.quick else DEFAULT).items()
+    }
+    tasks = [int(t) for t in size["tasks"].split(",")]
+
+    from lerobot_policy_simvla.dataset_tools.libero.offline import prepare_offline_libero
+    from lerobot_policy_simvla.tools.offline_vlm import build_tiny_smolvlm, build_tiny_smolvlm2
+
+    out = args.out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    os.environ.setdefault("WANDB_MODE", "disabled")
+    prepare_offline_libero()  # env vars and asset links are inherited by the CLI subprocesses
+    (out / "settings.json").write_text(json.dumps(size, indent=1))
+
+    print(f"\n=== 1/5 record {size['demos']} scripted demos per task, {SUITE} tasks {tasks} ===", flush=True)
+    dataset, attempts_file = out / "dataset", out / "record_attempts.json"
+    if not attempts_file.exists():
+        if dataset.exists():  # a recording that stopped half-way: LeRobotDataset.create needs a new folder
+            shutil.rmtree(dataset)
+        command = record_command(
+            dataset,
+            size["demos"],
+            tasks,
+            size["image"],
+            size["eval_episodes"],
+            attempts_file,
+            size["record_steps"],
+        )
+        run_cli(command, out / "record.log")
+    attempts = json.loads(attempts_file.read_text())
+    expert = {
+        str(t): (
+            sum(a["success"] for a in attempts if a["task_id"] == t),
+            sum(a["task_id"] == t for a in attempts),
+        )
+        for t in tasks
+    }
+    layout = layout_identifies_task(dataset)
+
+    print(
+        "\n=== 2-3/5 train each policy with lerobot-train (fp32, same steps and batch), then evaluate it "
+        f"with lerobot-eval ({size['eval_episodes']} episodes per task) ===",
+        flush=True,
+    )
+    vlm, smolvla_vlm = out / "tiny_vlm", out / "tiny_smolvla_vlm"  # random init, the same tiny architecture
+    if not (smolvla_vlm / "config.json").exists():
+        build_tiny_smolvlm(vlm)
+        build_tiny_smolvlm2(smolvla_vlm)
+    checkpoints = {
+        name: out / "train" / name / "checkpoints" / "last" / "pretrained_model" for name in POLICIES
+    }
+    checkpoints[FLOOR] = out / "untrained" / "pretrained_model"
+    evals = {name: out / "eval" / name.replace(" ", "_") for name in checkpoints}
+    # Two lanes side by side, one core each (torch's threads and the software renderer's, llvmpipe); the
+    # times in the table come from stage 4, measured alone.
+    env = os.environ | ({"OMP_NUM_THREADS": "1", "LP_NUM_THREADS": "1"} if args.jobs > 1 else {})
+
+    def train(name: str) -> None:
+        run = out / "train" / name
+        if checkpoints[name].exists():
+            return
+        if run.exists():  # a run that stopped: lerobot-train refuses an existing output dir without --resume
+            shutil.rmtree(run)
+        command = [
+            str(BIN / "lerobot-train"),
+            *train_flags(name, vlm, smolvla_vlm, size["image"]),
+            f"--dataset.repo_id={REPO_ID}",
+            f"--dataset.root={dataset}",
+            "--policy.device=cpu",
+            "--policy.push_to_hub=false",
+            f"--steps={size['steps']}",
+            f"--batch_size={size['batch_size']}",
+            f"--save_freq={size['steps']}",
+            f"--log_freq={max(1, min(100, size['steps'] // 2))}",
+            "--num_workers=0",
+            "--seed=1000",
+            "--wandb.enable=false",
+            f"--output_dir={run}",
+        ]
+        run_cli(command, out / f"train_{name}.log", prefix=f"[{name}] ", env=env)
+
+    def evaluate(name: str) -> None:
+        if not (evals[name] / "eval_info.json").exists():
+            command = eval_command(
+                checkpoints[name],
+                tasks,
+                size["image"],
+                size["eval_episodes"],
+                size["episode_length"],
+                evals[name],
+            )
+            run_cli(command, out / f"eval_{name.replace(' ', '_')}.log", prefix=f"[{name}] ", env=env)
+
+    trained = {name: threading.Event() for name in POLICIES}
+
+    def job(step: tuple[str, str]) -> None:
+        what, name = step
+        if what == "train":
+            try:
+                train(name)
+            finally:
+                trained[name].set()  # also on failure: its evaluation then fails instead of waiting
+            return
+        trained["SimVLA" if name == FLOOR else name].wait()
+        if name == FLOOR and not (checkpoints[FLOOR] / "model.safetensors").exists():
+            untrained_copy(
+                checkpoints["SimVLA"], checkpoints[FLOOR]
+            )  # SimVLA's config and stats, fresh weights
+        evaluate(name)
+
+    # An order that keeps both lanes busy (ACT trains slowest here) and gives the baselines' results first.
+    plan = [("train", "SimVLA"), ("train", "SmolVLA"), ("eval", "SmolVLA"), ("train", "ACT")]
+    plan += [("eval", "SimVLA"), ("eval", "ACT"), ("eval", FLOOR)]
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        list(pool.map(job, plan))  # list(): re-raises a failed stage here
+
+    print("\n=== 4/5 time one training step and one chunk of each policy ===", flush=True)
+    timing_file = out / "timing.json"
+    timing = json.loads(timing_file.read_text()) if timing_file.exists() else {}
+    for name in POLICIES:
+        if name not in timing:
+            load = wait_until_quiet(0 if args.quick else 900)
+            timing[name] = time_policy(checkpoints[name], dataset, size["batch_size"], args.timing_repeats)
+            timing[name]["load_average_at_start"] = load
+            timing_file.write_text(json.dumps(timing, indent=1))
+
+    print("\n=== 5/5 the table ===", flush=True)
+    results = {
+        "settings": size,
+        "tasks": tasks,
+        "expert_success": expert,
+        "layout": layout,
+        "policies": {},
+    }
+    for name in checkpoints:
+        per_task = successes(evals[name] / "eval_info.json")
+        won, n = sum(s for s, _ in per_task.values()), sum(k for _, k in per_task.values())
+        results["policies"][name] = {
+            "per_task": per_task,
+            "overall": won / n,
+            "overall_ci95": wilson(won, n),
+            "episodes": n,
+            "final_loss": last_loss(out / f"train_{name}.log") if name in POLICIES else None,
+            "timing": timing.get(name),
+        }
+    (out / "results.json").write_text(json.dumps(results, indent=1))
+    results = json.loads((out / "results.json").read_text())  # what the file holds: lists, string keys
+    print(table(results))
+    print(f"\nexpert success per task: {expert}; first-frame 1-NN task accuracy {layout}\nresults in {out}")
+    return results
+
+
+if __name__ == "__main__":
+    main()

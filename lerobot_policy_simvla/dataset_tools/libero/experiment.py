@@ -1,0 +1,110 @@
+"""The steps the offline LIBERO experiments share (`examples/libero_quickstart.py`,
+`benchmarks/learning.py`): run a LeRobot CLI with its log, the command lines that record scripted demos
+and evaluate in LIBERO, the quick-start's small SimVLA, and the untrained copy of a checkpoint.
+
+Every step runs the real CLI in its own process, so the simulator's threads end with it.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+BIN = Path(sys.executable).parent
+SUITE = "libero_spatial"
+
+
+def run_cli(cmd: list[str], log: Path, prefix: str = "", env: dict[str, str] | None = None) -> None:
+    """Run a command, keep its full log and stream its progress lines (training steps, success rates,
+    recorded demos); exits with the log's tail when it fails."""
+    print(f"{prefix}$ {' '.join(cmd)}", flush=True)
+    with open(log, "w") as f:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+        for line in proc.stdout:
+            f.write(line)
+            if "step:" in line or "pc_success" in line or line.startswith("[record]"):
+                print(f"{prefix}  {line.rstrip()[-160:]}", flush=True)
+    if proc.wait():
+        tail = "".join(log.read_text().splitlines(keepends=True)[-30:])
+        sys.exit(f"{tail}\n{cmd[0]} failed (exit {proc.returncode}); full log: {log}")
+
+
+def record_command(
+    root: Path,
+    episodes: int,
+    tasks: list[int],
+    image: int,
+    first_init_state: int,
+    report: Path,
+    max_steps: int | None = None,
+) -> list[str]:
+    """Scripted demos of `tasks`, `episodes` each, from init states `first_init_state` on (lerobot-eval's
+    episode i starts from init state i, so first_init_state ≥ the eval episodes keeps the eval unseen)."""
+    return [
+        sys.executable,
+        "-m",
+        "lerobot_policy_simvla.dataset_tools.libero.record",
+        f"--root={root}",
+        f"--episodes={episodes}",
+        f"--tasks={','.join(map(str, tasks))}",
+        f"--height={image}",
+        f"--width={image}",
+        "--images",  # PNG frames: far cheaper to read at random during training than video on a CPU
+        f"--max-failures={episodes}",
+        f"--first-init-state={first_init_state}",
+        f"--report={report}",
+        *([f"--max-steps={max_steps}"] if max_steps else []),
+    ]
+
+
+def eval_command(
+    checkpoint: Path, tasks: list[int], image: int, episodes: int, episode_length: int, out: Path
+) -> list[str]:
+    """lerobot-eval on LIBERO: `episodes` per task; the fixed seed gives every policy the same episodes."""
+    return [
+        str(BIN / "lerobot-eval"),
+        f"--policy.path={checkpoint}",
+        "--env.type=libero",
+        f"--env.task={SUITE}",
+        f"--env.task_ids=[{','.join(map(str, tasks))}]",
+        f"--env.observation_height={image}",
+        f"--env.observation_width={image}",
+        f"--env.episode_length={episode_length}",
+        f"--eval.n_episodes={episodes}",
+        "--eval.batch_size=1",
+        "--eval.use_async_envs=false",
+        "--seed=1000",
+        f"--output_dir={out}",
+    ]
+
+
+def small_simvla_flags(vlm: str, load_vlm_weights: bool = False) -> list[str]:
+    """The quick-start's SimVLA: a small head, small images and a higher LR, so that it trains on a CPU in
+    minutes."""
+    return [
+        "--policy.type=simvla",
+        f"--policy.vlm_model_name={vlm}",
+        f"--policy.load_vlm_weights={str(load_vlm_weights).lower()}",
+        *([] if load_vlm_weights else ["--policy.image_size=64"]),
+        "--policy.head_hidden_size=256",
+        "--policy.head_depth=4",
+        "--policy.head_num_heads=4",
+        "--policy.optimizer_lr=1e-3",
+    ]
+
+
+def untrained_copy(trained: Path, dst: Path) -> Path:
+    """The trained checkpoint (config, vlm/, processors with the same stats) with freshly initialised weights:
+    the floor that shows what training added. The VLM starts as the config's `vlm_model_name` gives it."""
+    import shutil
+
+    import torch
+
+    from lerobot_policy_simvla import SimVLAPolicy
+    from lerobot_policy_simvla.checkpoint import load_config
+
+    shutil.copytree(trained, dst, dirs_exist_ok=True)
+    torch.manual_seed(0)
+    SimVLAPolicy(load_config(trained)).save_pretrained(dst)
+    return dst

@@ -1,0 +1,82 @@
+"""`benchmarks/learning.py --quick`: every stage of the head-to-head (record, three lerobot-train runs, the
+lerobot-eval runs, the timing, the table) at toy size, through the real CLIs and the LIBERO simulator.
+
+A few minutes on 2 CPU cores. Needs the `libero` and `bench` extras (LeRobot's SmolVLA).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import learning
+import pytest
+
+
+def test_wilson_interval_matches_the_closed_form():
+    # 0/10 and 10/10: the rule-of-three-like bounds; 5/10: symmetric about 0.5
+    assert learning.wilson(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
+    assert learning.wilson(10, 10) == pytest.approx((0.7225, 1.0), abs=1e-4)
+    assert learning.wilson(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
+    lo, hi = learning.wilson(3, 40)
+    assert lo < 3 / 40 < hi
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("learning")
+    home = out / "home"
+    home.mkdir()
+    with pytest.MonkeyPatch.context() as mp:
+        for name, value in (
+            ("HOME", str(home)),
+            ("LIBERO_CONFIG_PATH", str(out / "libero_config")),
+            ("HF_HOME", str(out / "hf_home")),
+            ("HF_LEROBOT_HOME", str(out / "hf_lerobot")),
+            ("HF_HUB_OFFLINE", "1"),
+            ("WANDB_MODE", "disabled"),
+        ):
+            mp.setenv(name, value)
+        results = learning.main(["--quick", "--out", str(out / "run")])
+        yield out / "run", results
+
+
+def test_quick_run_produces_every_stage(quick_run):
+    out, results = quick_run
+    tasks = results["tasks"]
+    assert (out / "dataset" / "meta" / "info.json").is_file()
+    attempts = json.loads((out / "record_attempts.json").read_text())
+    assert {a["task_id"] for a in attempts if a["success"]} == set(tasks)  # a demo of every task
+    for name in learning.POLICIES:
+        assert (out / "train" / name / "checkpoints" / "last" / "pretrained_model" / "config.json").is_file()
+        timing = results["policies"][name]["timing"]
+        assert timing["train_step_s"] > 0 and timing["chunk_s"] > 0 and timing["trainable_params"] > 0
+        assert results["policies"][name]["final_loss"] > 0
+    assert set(results["policies"]) == {*learning.POLICIES, learning.FLOOR}
+    assert json.loads((out / "results.json").read_text()) == results
+    # the SmolVLA baseline trains its VLM: frozen random features would be no baseline
+    smolvla = out / "train" / "SmolVLA" / "checkpoints" / "last" / "pretrained_model" / "config.json"
+    smolvla = json.loads(smolvla.read_text())
+    assert smolvla["train_expert_only"] is False and smolvla["freeze_vision_encoder"] is False
+
+
+def test_the_table_is_computed_from_the_eval_results(quick_run):
+    out, results = quick_run
+    for name, r in results["policies"].items():
+        info = json.loads((out / "eval" / name.replace(" ", "_") / "eval_info.json").read_text())
+        per_task = {str(t["task_id"]): t["metrics"]["successes"] for t in info["per_task"]}
+        assert r["per_task"] == {t: [sum(s), len(s)] for t, s in per_task.items()}
+    # Rewrite one policy's eval result: the table (every other stage cached) must follow it.
+    eval_info = out / "eval" / "ACT" / "eval_info.json"
+    info = json.loads(eval_info.read_text())
+    for task in info["per_task"]:
+        task["metrics"]["successes"] = [True] * len(task["metrics"]["successes"])
+    eval_info.write_text(json.dumps(info))
+    timed = os.path.getmtime(out / "timing.json")
+    again = learning.main(["--quick", "--out", str(out)])
+    act = again["policies"]["ACT"]
+    assert act["overall"] == 1.0 and act["overall_ci95"] == list(
+        learning.wilson(act["episodes"], act["episodes"])
+    )
+    assert again["policies"]["SimVLA"] == results["policies"]["SimVLA"]
+    assert os.path.getmtime(out / "timing.json") == timed  # cached stages are not re-run

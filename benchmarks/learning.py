@@ -44,7 +44,7 @@ REPO_ID = "local/libero_spatial_scripted"
 POLICIES = ("SimVLA", "SmolVLA", "ACT")
 FLOOR = "SimVLA untrained"
 # episode_length: lerobot-eval's step budget (LeRobot's libero_spatial default: 280); record_steps: the
-# scripted expert's per attempt (it needs about 90-110 steps)
+# scripted expert's per attempt (its demos take 80-150 steps)
 DEFAULT = dict(
     tasks="0,1,2,8",
     demos=10,
@@ -85,8 +85,8 @@ def train_flags(policy: str, vlm: Path, smolvla_vlm: Path, image: int) -> list[s
 
 
 def layout_identifies_task(dataset: Path) -> dict:
-    """Leave-one-out nearest neighbour on the first frame of each demo: 1.0 means the scene layout alone
-    names the task, so a policy without language (ACT) can still solve every task."""
+    """The share of demos whose nearest other first frame (pixels of the main camera) is of the same task: how
+    plainly the scene layout shows the task, which is all that a policy without language (ACT) can go on."""
     import numpy as np
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -112,8 +112,9 @@ def last_loss(train_log: Path) -> float:
 
 
 def time_policy(checkpoint: Path, dataset: Path, batch_size: int, repeats: int) -> dict:
-    """Median time of one training step (forward, backward, optimizer) at `batch_size` and of one chunk
-    (`predict_action_chunk`, batch 1), plus the trainable parameter count, on the loaded checkpoint."""
+    """Median time of one training step at `batch_size` (a batch loaded and preprocessed, forward, backward,
+    optimizer step) and of one chunk (`predict_action_chunk`, batch 1), plus the trainable parameter count, on
+    the loaded checkpoint."""
     import torch
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.datasets.factory import resolve_delta_timestamps
@@ -217,7 +218,7 @@ def main(argv=None) -> dict:
     p.add_argument("--quick", action="store_true", help="every stage at toy size (a smoke test)")
     for key, value in DEFAULT.items():
         p.add_argument(f"--{key.replace('_', '-')}", type=type(value), default=None, help=f"default {value}")
-    p.add_argument("--jobs", type=int, default=2, help="evaluations run side by side (2 cores here)")
+    p.add_argument("--jobs", type=int, default=2, help="trainings and evaluations side by side (2 cores)")
     p.add_argument("--timing-repeats", type=int, default=10)
     args = p.parse_args(argv)
     size = {
@@ -234,7 +235,14 @@ def main(argv=None) -> dict:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("WANDB_MODE", "disabled")
     prepare_offline_libero()  # env vars and asset links are inherited by the CLI subprocesses
-    (out / "settings.json").write_text(json.dumps(size, indent=1))
+    settings = out / "settings.json"
+    cached = json.loads(settings.read_text()) if settings.exists() else size
+    if cached != size:
+        raise SystemExit(
+            f"{out} holds the stages of a run with other settings ({json.dumps(cached)}): its cached "
+            "outputs would be mixed with this run's. Pass a new --out, or the same settings to resume it"
+        )
+    settings.write_text(json.dumps(size, indent=1))
 
     print(f"\n=== 1/5 record {size['demos']} scripted demos per task, {SUITE} tasks {tasks} ===", flush=True)
     dataset, attempts_file = out / "dataset", out / "record_attempts.json"

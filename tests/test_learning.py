@@ -80,3 +80,9 @@ def test_the_table_is_computed_from_the_eval_results(quick_run):
     )
     assert again["policies"]["SimVLA"] == results["policies"]["SimVLA"]
     assert os.path.getmtime(out / "timing.json") == timed  # cached stages are not re-run
+
+
+def test_a_cached_run_with_other_settings_is_refused(quick_run):
+    out, _ = quick_run
+    with pytest.raises(SystemExit, match="other settings.*Pass a new --out"):
+        learning.main(["--quick", "--out", str(out), "--steps", "5"])

@@ -277,10 +277,12 @@ def build_tiny_florence2(out_dir: str | Path, seed: int = 0) -> Path:
 def main(argv=None):
     parser = argparse.ArgumentParser(description="Write a tiny random-weight VLM directory (offline).")
     parser.add_argument("out_dir")
-    parser.add_argument("--arch", choices=["smolvlm", "florence2"], default="smolvlm")
+    builders = dict(smolvlm=build_tiny_smolvlm, florence2=build_tiny_florence2, smolvlm2=build_tiny_smolvlm2)
+    parser.add_argument(
+        "--arch", choices=list(builders), default="smolvlm", help="smolvlm2: SmolVLA's backbone, no weights"
+    )
     args = parser.parse_args(argv)
-    build = build_tiny_smolvlm if args.arch == "smolvlm" else build_tiny_florence2
-    print(build(args.out_dir))
+    print(builders[args.arch](args.out_dir))
 
 
 if __name__ == "__main__":

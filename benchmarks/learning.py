@@ -31,12 +31,12 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from lerobot_policy_simvla.dataset_tools.libero.experiment import (
-    BIN,
     SUITE,
     eval_command,
     record_command,
     run_cli,
     small_simvla_flags,
+    train_command,
     untrained_copy,
 )
 
@@ -293,22 +293,8 @@ def main(argv=None) -> dict:
             return
         if run.exists():  # a run that stopped: lerobot-train refuses an existing output dir without --resume
             shutil.rmtree(run)
-        command = [
-            str(BIN / "lerobot-train"),
-            *train_flags(name, vlm, smolvla_vlm, size["image"]),
-            f"--dataset.repo_id={REPO_ID}",
-            f"--dataset.root={dataset}",
-            "--policy.device=cpu",
-            "--policy.push_to_hub=false",
-            f"--steps={size['steps']}",
-            f"--batch_size={size['batch_size']}",
-            f"--save_freq={size['steps']}",
-            f"--log_freq={max(1, min(100, size['steps'] // 2))}",
-            "--num_workers=0",
-            "--seed=1000",
-            "--wandb.enable=false",
-            f"--output_dir={run}",
-        ]
+        flags = [*train_flags(name, vlm, smolvla_vlm, size["image"]), "--seed=1000"]
+        command = train_command(flags, REPO_ID, dataset, size["steps"], size["batch_size"], run)
         run_cli(command, out / f"train_{name}.log", prefix=f"[{name}] ", env=env)
 
     def evaluate(name: str) -> None:
@@ -321,7 +307,7 @@ def main(argv=None) -> dict:
                 size["episode_length"],
                 evals[name],
             )
-            run_cli(command, out / f"eval_{name.replace(' ', '_')}.log", prefix=f"[{name}] ", env=env)
+            run_cli(command, out / f"eval_{evals[name].name}.log", prefix=f"[{name}] ", env=env)
 
     trained = {name: threading.Event() for name in POLICIES}
 

@@ -20,11 +20,11 @@ import time
 from pathlib import Path
 
 from lerobot_policy_simvla.dataset_tools.libero.experiment import (
-    BIN,
     eval_command,
     record_command,
     run_cli,
     small_simvla_flags,
+    train_command,
     untrained_copy,
 )
 
@@ -84,26 +84,16 @@ def main(argv=None) -> dict:
     vlm = args.vlm or str(build_tiny_smolvlm(out / "tiny_vlm"))
     train = out / "train"
     if not (train / "checkpoints" / "last").exists():
-        run_cli(
-            [
-                str(BIN / "lerobot-train"),
-                *small_simvla_flags(vlm, args.load_vlm_weights),
-                f"--dataset.repo_id={DEFAULT_REPO_ID}",
-                f"--dataset.root={dataset}",
-                "--dataset.video_backend=pyav",
-                "--policy.device=cpu",
-                "--policy.push_to_hub=false",
-                f"--steps={args.steps}",
-                f"--batch_size={args.batch_size}",
-                f"--save_freq={args.steps}",
-                "--log_freq=100",
-                "--num_workers=0",
-                "--wandb.enable=false",
-                f"--output_dir={train}",
-                *train_overrides,
-            ],
-            out / "train.log",
+        command = train_command(
+            small_simvla_flags(vlm, args.load_vlm_weights),
+            DEFAULT_REPO_ID,
+            dataset,
+            args.steps,
+            args.batch_size,
+            train,
+            overrides=train_overrides,
         )
+        run_cli(command, out / "train.log")
     times["train_s"] = round(time.monotonic() - t)
 
     trained = train / "checkpoints" / "last" / "pretrained_model"

@@ -1,6 +1,6 @@
 """The steps the offline LIBERO experiments share (`examples/libero_quickstart.py`,
-`benchmarks/learning.py`): run a LeRobot CLI with its log, the command lines that record scripted demos
-and evaluate in LIBERO, the quick-start's small SimVLA, and the untrained copy of a checkpoint.
+`benchmarks/learning.py`): run a LeRobot CLI with its log, the command lines that record scripted demos,
+train and evaluate in LIBERO, the quick-start's small SimVLA, and the untrained copy of a checkpoint.
 
 Every step runs the real CLI in its own process, so the simulator's threads end with it.
 """
@@ -55,6 +55,36 @@ def record_command(
         f"--first-init-state={first_init_state}",
         f"--report={report}",
         *([f"--max-steps={max_steps}"] if max_steps else []),
+    ]
+
+
+def train_command(
+    policy_flags: list[str],
+    repo_id: str,
+    dataset: Path,
+    steps: int,
+    batch_size: int,
+    out: Path,
+    overrides: list[str] = (),
+) -> list[str]:
+    """lerobot-train on a local dataset, on the CPU, saving once at the end. `policy_flags` pick the policy;
+    `overrides` come last, so they win over every flag here."""
+    return [
+        str(BIN / "lerobot-train"),
+        *policy_flags,
+        f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={dataset}",
+        "--dataset.video_backend=pyav",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        f"--steps={steps}",
+        f"--batch_size={batch_size}",
+        f"--save_freq={steps}",
+        f"--log_freq={max(1, min(100, steps // 2))}",
+        "--num_workers=0",
+        "--wandb.enable=false",
+        f"--output_dir={out}",
+        *overrides,
     ]
 
 

@@ -10,7 +10,8 @@ Stages, each cached in --out so that a run that stops resumes where it stopped:
    SmolVLM of the same tiny architecture and image size, its VLM trained) and ACT (LeRobot's `act`,
    no pretrained backbone) with the real `lerobot-train`, fp32, the same steps and batch size;
 3. evaluate each, and the untrained SimVLA as the floor, with the real `lerobot-eval` on init states the
-   demos did not use: the same episodes for every policy;
+   demos did not use: the same episodes for every policy; and the second run, SimVLA with one small-data
+   setting changed each (`VARIANTS`), trained and evaluated the same way;
 4. time one training step and one chunk of each policy, alone on the machine;
 5. the table (success per task and overall with 95 % Wilson intervals, final loss, times, trainable
    parameters), printed and written to results.json, computed from the stages' outputs.
@@ -43,6 +44,11 @@ from lerobot_policy_simvla.dataset_tools.libero.experiment import (
 REPO_ID = "local/libero_spatial_scripted"
 POLICIES = ("SimVLA", "SmolVLA", "ACT")
 FLOOR = "SimVLA untrained"
+# The second run: SimVLA with one setting changed each, for what a small dataset and a random-init VLM need.
+VLM_LR = "SimVLA VLM-LR-1.0"  # the VLM at the head's LR: T6's 0.1 x assumes a pretrained VLM
+REPLAN = "SimVLA replan-1"  # SimVLA's own checkpoint, re-planning after every action instead of every 5
+VARIANTS = {VLM_LR: ["--policy.vlm_lr_multiplier=1.0"], REPLAN: ["--policy.n_action_steps=1"]}
+TRAINED = (*POLICIES, VLM_LR)
 # episode_length: lerobot-eval's step budget (LeRobot's libero_spatial default: 280); record_steps: the
 # scripted expert's per attempt (its demos take 80-150 steps)
 DEFAULT = dict(
@@ -70,8 +76,8 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
 
 def train_flags(policy: str, vlm: Path, smolvla_vlm: Path, image: int) -> list[str]:
     """Each policy's own configuration; only the data, steps, batch, image size and precision are shared."""
-    if policy == "SimVLA":
-        return [*small_simvla_flags(str(vlm)), "--policy.dtype=float32"]
+    if policy.startswith("SimVLA"):
+        return [*small_simvla_flags(str(vlm)), "--policy.dtype=float32", *VARIANTS.get(policy, [])]
     if policy == "SmolVLA":
         return [
             "--policy.type=smolvla",
@@ -82,6 +88,10 @@ def train_flags(policy: str, vlm: Path, smolvla_vlm: Path, image: int) -> list[s
             f"--policy.resize_imgs_with_padding=[{image},{image}]",
         ]
     return ["--policy.type=act", "--policy.pretrained_backbone_weights=null"]  # no download here
+
+
+def folder(name: str) -> str:
+    return name.replace(" ", "_")
 
 
 def layout_identifies_task(dataset: Path) -> dict:
@@ -279,23 +289,25 @@ def main(argv=None) -> dict:
         build_tiny_smolvlm(vlm)
         build_tiny_smolvlm2(smolvla_vlm)
     checkpoints = {
-        name: out / "train" / name / "checkpoints" / "last" / "pretrained_model" for name in POLICIES
+        name: out / "train" / folder(name) / "checkpoints" / "last" / "pretrained_model" for name in TRAINED
     }
     checkpoints[FLOOR] = out / "untrained" / "pretrained_model"
-    evals = {name: out / "eval" / name.replace(" ", "_") for name in checkpoints}
+    checkpoints[REPLAN] = checkpoints["SimVLA"]
+    trainer = {name: name for name in TRAINED} | {FLOOR: "SimVLA", REPLAN: "SimVLA"}  # whose weights it runs
+    evals = {name: out / "eval" / folder(name) for name in checkpoints}
     # Two lanes side by side, one core each (torch's threads and the software renderer's, llvmpipe); the
     # times in the table come from stage 4, measured alone.
     env = os.environ | ({"OMP_NUM_THREADS": "1", "LP_NUM_THREADS": "1"} if args.jobs > 1 else {})
 
     def train(name: str) -> None:
-        run = out / "train" / name
+        run = out / "train" / folder(name)
         if checkpoints[name].exists():
             return
         if run.exists():  # a run that stopped: lerobot-train refuses an existing output dir without --resume
             shutil.rmtree(run)
         flags = [*train_flags(name, vlm, smolvla_vlm, size["image"]), "--seed=1000"]
         command = train_command(flags, REPO_ID, dataset, size["steps"], size["batch_size"], run)
-        run_cli(command, out / f"train_{name}.log", prefix=f"[{name}] ", env=env)
+        run_cli(command, out / f"train_{folder(name)}.log", prefix=f"[{name}] ", env=env)
 
     def evaluate(name: str) -> None:
         if not (evals[name] / "eval_info.json").exists():
@@ -306,10 +318,11 @@ def main(argv=None) -> dict:
                 size["eval_episodes"],
                 size["episode_length"],
                 evals[name],
+                [] if name in TRAINED else VARIANTS.get(name, []),
             )
             run_cli(command, out / f"eval_{evals[name].name}.log", prefix=f"[{name}] ", env=env)
 
-    trained = {name: threading.Event() for name in POLICIES}
+    trained = {name: threading.Event() for name in TRAINED}
 
     def job(step: tuple[str, str]) -> None:
         what, name = step
@@ -319,7 +332,7 @@ def main(argv=None) -> dict:
             finally:
                 trained[name].set()  # also on failure: its evaluation then fails instead of waiting
             return
-        trained["SimVLA" if name == FLOOR else name].wait()
+        trained[trainer[name]].wait()
         if name == FLOOR and not (checkpoints[FLOOR] / "model.safetensors").exists():
             untrained_copy(
                 checkpoints["SimVLA"], checkpoints[FLOOR]
@@ -329,18 +342,21 @@ def main(argv=None) -> dict:
     # An order that keeps both lanes busy (ACT trains slowest here) and gives the baselines' results first.
     plan = [("train", "SimVLA"), ("train", "SmolVLA"), ("eval", "SmolVLA"), ("train", "ACT")]
     plan += [("eval", "SimVLA"), ("eval", "ACT"), ("eval", FLOOR)]
+    plan += [("train", VLM_LR), ("eval", REPLAN), ("eval", VLM_LR)]
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         list(pool.map(job, plan))  # list(): re-raises a failed stage here
 
     print("\n=== 4/5 time one training step and one chunk of each policy ===", flush=True)
     timing_file = out / "timing.json"
     timing = json.loads(timing_file.read_text()) if timing_file.exists() else {}
-    for name in POLICIES:
+    for name in TRAINED:
         if name not in timing:
             load = wait_until_quiet(0 if args.quick else 900)
             timing[name] = time_policy(checkpoints[name], dataset, size["batch_size"], args.timing_repeats)
             timing[name]["load_average_at_start"] = load
             timing_file.write_text(json.dumps(timing, indent=1))
+    # the same checkpoint and chunk as SimVLA's, one chunk per executed action
+    timing[REPLAN] = timing["SimVLA"] | {"action_s": timing["SimVLA"]["chunk_s"], "n_action_steps": 1}
 
     print("\n=== 5/5 the table ===", flush=True)
     results = {
@@ -358,7 +374,7 @@ def main(argv=None) -> dict:
             "overall": won / n,
             "overall_ci95": wilson(won, n),
             "episodes": n,
-            "final_loss": last_loss(out / f"train_{name}.log") if name in POLICIES else None,
+            "final_loss": last_loss(out / f"train_{folder(trainer[name])}.log") if name != FLOOR else None,
             "timing": timing.get(name),
         }
     (out / "results.json").write_text(json.dumps(results, indent=1))

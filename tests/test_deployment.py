@@ -9,7 +9,7 @@ import torch
 from conftest import make_batch, make_config, render_card, run_cli, tiny_policy_flags, train_two_steps
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
-from lerobot_policy_simvla import SimVLAPolicy
+from lerobot_policy_simvla import SimVLAPolicy, modeling_simvla
 from lerobot_policy_simvla.inputs import views_to_pixels
 
 
@@ -44,7 +44,9 @@ def rtc_distances(policy: SimVLAPolicy, delay: int) -> tuple[float, float]:
 
 
 @pytest.mark.parametrize(
-    "fast", [{}, {"compile_model": True}, {"compile_model": True, "inference_bf16": True}]
+    "fast",
+    [{}, {"compile_model": True}, {"compile_model": True, "inference_bf16": True}],
+    ids=["eager", "compiled_model", "compiled_model_bf16"],  # the mutation run deselects "compiled_model"
 )
 def test_rtc_guidance_pulls_the_delayed_actions_onto_the_leftover(tiny_smolvlm, fast):
     policy = tiny_policy(tiny_smolvlm, **fast)
@@ -104,7 +106,7 @@ def test_compile_model_is_the_flag(tiny_smolvlm):
 
 
 # --- cameras absent from an observation ----------------------------------------------------------------
-def test_absent_views_are_blank_and_masked_out_of_the_vlm(tiny_smolvlm):
+def test_absent_views_are_blank_and_masked_out_of_the_vlm(tiny_smolvlm, monkeypatch):
     batch = make_batch()
     del batch["observation.images.image2"]
     with pytest.raises(KeyError, match="--policy.empty_cameras=1"):
@@ -126,6 +128,12 @@ def test_absent_views_are_blank_and_masked_out_of_the_vlm(tiny_smolvlm):
     assert torch.allclose(z[mask], z_noisy[mask], atol=1e-5)
     per_view = (mask.shape[1] - inputs.input_ids.shape[1]) // 3
     assert mask[:, :per_view].all() and not mask[:, per_view : 3 * per_view].any()  # the head's mask too
+    # ... and so the actions do not either: the model's own observe passes the view mask on
+    noise = torch.randn(2, policy.config.chunk_size, policy.config.action_dim)
+    with torch.no_grad():
+        actions = policy.model.sample_actions(inputs, noise)
+        monkeypatch.setattr(modeling_simvla, "views_to_pixels", lambda views, config: noisy)
+        assert torch.allclose(policy.model.sample_actions(inputs, noise), actions, atol=1e-5)
 
 
 def test_train_and_predict_with_a_camera_missing(tiny_smolvlm):

@@ -124,6 +124,19 @@ def test_bad_observation(policy, case):
     assert calls == []
 
 
+def test_the_pixel_range_is_inclusive_at_its_tolerance_and_the_error_names_the_bad_camera(policy):
+    from lerobot_policy_simvla.inputs import PIXEL_TOLERANCE
+
+    batch = make_batch()
+    edge = batch["observation.images.image"].clone()  # in range: it touches both bounds exactly
+    edge[..., 0, 0], edge[..., 0, 1] = -PIXEL_TOLERANCE, 1 + PIXEL_TOLERANCE
+    policy.predict_action_chunk(batch | {"observation.images.image": edge})
+    second = batch["observation.images.image2"] + 0.01
+    bad = {"observation.images.image": edge, "observation.images.image2": second}
+    with pytest.raises(ValueError, match=r"^observation\.images\.image2 has values"):  # the second camera's
+        policy.predict_action_chunk(batch | bad)
+
+
 def test_action_dimension_mismatch_in_training(policy):
     batch = make_batch()
     with pytest.raises(ValueError, match="chunk_size, action dim"):
@@ -298,7 +311,11 @@ def test_constant_action_dims_are_allowed_with_a_warning(tiny_smolvlm, caplog):
     stats = {**STATS, "action": {"mean": torch.ones(7), "std": torch.tensor([1.0, 1, 1, 0, 0, 0, 1])}}
     with caplog.at_level(logging.WARNING):
         _, post = make_simvla_pre_post_processors(make_config(tiny_smolvlm), stats)
-    assert any("[3, 4, 5]" in r.message for r in caplog.records)
+    assert sum("[3, 4, 5]" in r.message for r in caplog.records) == 1  # once, of the dataset's stats
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        make_simvla_pre_post_processors(make_config(tiny_smolvlm), STATS)  # nothing constant: no warning
+    assert not any("constant" in r.message for r in caplog.records)
     assert torch.equal(post(torch.full((1, 7), 0.3))[0, 3:6], torch.ones(3))
 
 

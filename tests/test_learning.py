@@ -47,12 +47,23 @@ def test_quick_run_produces_every_stage(quick_run):
     assert (out / "dataset" / "meta" / "info.json").is_file()
     attempts = json.loads((out / "record_attempts.json").read_text())
     assert {a["task_id"] for a in attempts if a["success"]} == set(tasks)  # a demo of every task
-    for name in learning.POLICIES:
-        assert (out / "train" / name / "checkpoints" / "last" / "pretrained_model" / "config.json").is_file()
+    for name in learning.TRAINED:
+        checkpoint = out / "train" / learning.folder(name) / "checkpoints" / "last" / "pretrained_model"
+        assert (checkpoint / "config.json").is_file()
         timing = results["policies"][name]["timing"]
         assert timing["train_step_s"] > 0 and timing["chunk_s"] > 0 and timing["trainable_params"] > 0
         assert results["policies"][name]["final_loss"] > 0
-    assert set(results["policies"]) == {*learning.POLICIES, learning.FLOOR}
+    assert set(results["policies"]) == {*learning.POLICIES, learning.FLOOR, *learning.VARIANTS}
+    # the second run changes one setting each: in training (the saved config) or at evaluation (the log's
+    # config, as lerobot-eval printed it)
+    vlm_lr = out / "train" / learning.folder(learning.VLM_LR) / "checkpoints" / "last" / "pretrained_model"
+    assert json.loads((vlm_lr / "config.json").read_text())["vlm_lr_multiplier"] == 1.0
+    replan_log = (out / f"eval_{learning.folder(learning.REPLAN)}.log").read_text()
+    assert "'n_action_steps': 1," in replan_log and "'n_action_steps': 5," not in replan_log
+    assert (
+        results["policies"][learning.REPLAN]["timing"]["action_s"]
+        == results["policies"]["SimVLA"]["timing"]["chunk_s"]
+    )
     assert json.loads((out / "results.json").read_text()) == results
     # the SmolVLA baseline trains its VLM: frozen random features would be no baseline
     smolvla = out / "train" / "SmolVLA" / "checkpoints" / "last" / "pretrained_model" / "config.json"
@@ -63,7 +74,7 @@ def test_quick_run_produces_every_stage(quick_run):
 def test_the_table_is_computed_from_the_eval_results(quick_run):
     out, results = quick_run
     for name, r in results["policies"].items():
-        info = json.loads((out / "eval" / name.replace(" ", "_") / "eval_info.json").read_text())
+        info = json.loads((out / "eval" / learning.folder(name) / "eval_info.json").read_text())
         per_task = {str(t["task_id"]): t["metrics"]["successes"] for t in info["per_task"]}
         assert r["per_task"] == {t: [sum(s), len(s)] for t, s in per_task.items()}
     # Rewrite one policy's eval result: the table (every other stage cached) must follow it.

@@ -172,6 +172,15 @@ def test_an_int_state_normalises_as_the_same_values_in_float32(saved):
     assert not torch.equal(lerobot_step._apply_transform(state, "observation.state", "STATE"), as_float)
 
 
+def test_a_uint8_frame_of_an_identity_feature_passes_as_given(saved):
+    """Only normalised features are cast to float32; an IDENTITY one (the cameras) keeps its dtype."""
+    pre = PolicyProcessorPipeline.from_pretrained(saved, config_filename=PRE)
+    frame = torch.randint(0, 256, (2, 3, 8, 8), dtype=torch.uint8)
+    out = pre({"observation.state": torch.zeros(2, 8), "observation.images.image": frame, "task": ["a", "b"]})
+    assert out["observation.images.image"].dtype == torch.uint8
+    assert torch.equal(out["observation.images.image"], frame)
+
+
 def test_stats_passed_as_an_override_are_applied_and_checked(config, saved):
     """lerobot-train --policy.path (fine-tuning) passes the new dataset's stats under the steps' names."""
     new = {k: {"mean": v["mean"] + 1, "std": v["std"] * 2} for k, v in STATS.items()}

@@ -20,6 +20,8 @@ def run_cli(cmd: list[str], log: Path, prefix: str = "", env: dict[str, str] | N
     recorded demos); exits with the log's tail when it fails."""
     print(f"{prefix}$ {' '.join(cmd)}", flush=True)
     with open(log, "w") as f:
+        f.write(f"$ {' '.join(cmd)}\n")
+        f.flush()
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
         for line in proc.stdout:
             f.write(line)
@@ -89,9 +91,16 @@ def train_command(
 
 
 def eval_command(
-    checkpoint: Path, tasks: list[int], image: int, episodes: int, episode_length: int, out: Path
+    checkpoint: Path,
+    tasks: list[int],
+    image: int,
+    episodes: int,
+    episode_length: int,
+    out: Path,
+    overrides: list[str] = (),
 ) -> list[str]:
-    """lerobot-eval on LIBERO: `episodes` per task; the fixed seed gives every policy the same episodes."""
+    """lerobot-eval on LIBERO: `episodes` per task; the fixed seed gives every policy the same episodes.
+    `overrides` (`--policy.*` flags) come last and change the loaded config."""
     return [
         str(BIN / "lerobot-eval"),
         f"--policy.path={checkpoint}",
@@ -106,6 +115,7 @@ def eval_command(
         "--eval.use_async_envs=false",
         "--seed=1000",
         f"--output_dir={out}",
+        *overrides,
     ]
 
 

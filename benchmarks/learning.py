@@ -288,10 +288,11 @@ def main(argv=None) -> dict:
     if not (smolvla_vlm / "config.json").exists():
         build_tiny_smolvlm(vlm)
         build_tiny_smolvlm2(smolvla_vlm)
-    checkpoints = {
+    trained_model = {
         name: out / "train" / folder(name) / "checkpoints" / "last" / "pretrained_model" for name in TRAINED
     }
-    checkpoints[FLOOR] = out / "untrained" / "pretrained_model"
+    checkpoints = {name: trained_model[name] for name in POLICIES}  # the table's rows, in this order
+    checkpoints |= {FLOOR: out / "untrained" / "pretrained_model", VLM_LR: trained_model[VLM_LR]}
     checkpoints[REPLAN] = checkpoints["SimVLA"]
     trainer = {name: name for name in TRAINED} | {FLOOR: "SimVLA", REPLAN: "SimVLA"}  # whose weights it runs
     evals = {name: out / "eval" / folder(name) for name in checkpoints}

@@ -11,6 +11,7 @@ from conftest import make_batch, make_config, run_cli
 from safetensors.torch import load_file, save_file
 
 from lerobot_policy_simvla import SimVLAConfig, SimVLAPolicy
+from lerobot_policy_simvla.inputs import PIXEL_TOLERANCE
 from lerobot_policy_simvla.processor_simvla import make_simvla_pre_post_processors
 
 
@@ -125,8 +126,6 @@ def test_bad_observation(policy, case):
 
 
 def test_the_pixel_range_is_inclusive_at_its_tolerance_and_the_error_names_the_bad_camera(policy):
-    from lerobot_policy_simvla.inputs import PIXEL_TOLERANCE
-
     batch = make_batch()
     edge = batch["observation.images.image"].clone()  # in range: it touches both bounds exactly
     edge[..., 0, 0], edge[..., 0, 1] = -PIXEL_TOLERANCE, 1 + PIXEL_TOLERANCE

@@ -47,8 +47,10 @@ FLOOR = "SimVLA untrained"
 # The second run: SimVLA with one setting changed each, for what a small dataset and a random-init VLM need.
 VLM_LR = "SimVLA VLM-LR-1.0"  # the VLM at the head's LR: T6's 0.1 x assumes a pretrained VLM
 REPLAN = "SimVLA replan-1"  # SimVLA's own checkpoint, re-planning after every action instead of every 5
-VARIANTS = {VLM_LR: ["--policy.vlm_lr_multiplier=1.0"], REPLAN: ["--policy.n_action_steps=1"]}
-TRAINED = (*POLICIES, VLM_LR)
+TRAIN_FLAGS = {VLM_LR: ["--policy.vlm_lr_multiplier=1.0"]}  # trained anew with these lerobot-train flags
+EVAL_FLAGS = {REPLAN: ["--policy.n_action_steps=1"]}  # SimVLA's checkpoint, with these lerobot-eval flags
+VARIANTS = (*TRAIN_FLAGS, *EVAL_FLAGS)
+TRAINED = (*POLICIES, *TRAIN_FLAGS)
 # episode_length: lerobot-eval's step budget (LeRobot's libero_spatial default: 280); record_steps: the
 # scripted expert's per attempt (its demos take 80-150 steps)
 DEFAULT = dict(
@@ -77,7 +79,7 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
 def train_flags(policy: str, vlm: Path, smolvla_vlm: Path, image: int) -> list[str]:
     """Each policy's own configuration; only the data, steps, batch, image size and precision are shared."""
     if policy.startswith("SimVLA"):
-        return [*small_simvla_flags(str(vlm)), "--policy.dtype=float32", *VARIANTS.get(policy, [])]
+        return [*small_simvla_flags(str(vlm)), "--policy.dtype=float32", *TRAIN_FLAGS.get(policy, [])]
     if policy == "SmolVLA":
         return [
             "--policy.type=smolvla",
@@ -288,13 +290,15 @@ def main(argv=None) -> dict:
     if not (smolvla_vlm / "config.json").exists():
         build_tiny_smolvlm(vlm)
         build_tiny_smolvlm2(smolvla_vlm)
-    trained_model = {
-        name: out / "train" / folder(name) / "checkpoints" / "last" / "pretrained_model" for name in TRAINED
+    # the table's rows, in this order, and the training run whose config (and, but for the floor, weights)
+    # each one evaluates
+    trainer = {name: name for name in POLICIES} | {FLOOR: "SimVLA"} | {name: name for name in TRAIN_FLAGS}
+    trainer |= dict.fromkeys(EVAL_FLAGS, "SimVLA")
+    checkpoints = {
+        name: out / "train" / folder(run) / "checkpoints" / "last" / "pretrained_model"
+        for name, run in trainer.items()
     }
-    checkpoints = {name: trained_model[name] for name in POLICIES}  # the table's rows, in this order
-    checkpoints |= {FLOOR: out / "untrained" / "pretrained_model", VLM_LR: trained_model[VLM_LR]}
-    checkpoints[REPLAN] = checkpoints["SimVLA"]
-    trainer = {name: name for name in TRAINED} | {FLOOR: "SimVLA", REPLAN: "SimVLA"}  # whose weights it runs
+    checkpoints[FLOOR] = out / "untrained" / "pretrained_model"
     evals = {name: out / "eval" / folder(name) for name in checkpoints}
     # Two lanes side by side, one core each (torch's threads and the software renderer's, llvmpipe); the
     # times in the table come from stage 4, measured alone.
@@ -319,7 +323,7 @@ def main(argv=None) -> dict:
                 size["eval_episodes"],
                 size["episode_length"],
                 evals[name],
-                [] if name in TRAINED else VARIANTS.get(name, []),
+                EVAL_FLAGS.get(name, []),
             )
             run_cli(command, out / f"eval_{evals[name].name}.log", prefix=f"[{name}] ", env=env)
 

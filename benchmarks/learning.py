@@ -78,7 +78,7 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
 
 def train_flags(policy: str, vlm: Path, smolvla_vlm: Path, image: int) -> list[str]:
     """Each policy's own configuration; only the data, steps, batch, image size and precision are shared."""
-    if policy.startswith("SimVLA"):
+    if policy == "SimVLA" or policy in TRAIN_FLAGS:
         return [*small_simvla_flags(str(vlm)), "--policy.dtype=float32", *TRAIN_FLAGS.get(policy, [])]
     if policy == "SmolVLA":
         return [

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 BIN = Path(sys.executable).parent
@@ -67,7 +68,7 @@ def train_command(
     steps: int,
     batch_size: int,
     out: Path,
-    overrides: list[str] = (),
+    overrides: Sequence[str] = (),
 ) -> list[str]:
     """lerobot-train on a local dataset, on the CPU, saving once at the end. `policy_flags` pick the policy;
     `overrides` come last, so they win over every flag here."""
@@ -97,7 +98,7 @@ def eval_command(
     episodes: int,
     episode_length: int,
     out: Path,
-    overrides: list[str] = (),
+    overrides: Sequence[str] = (),
 ) -> list[str]:
     """lerobot-eval on LIBERO: `episodes` per task; the fixed seed gives every policy the same episodes.
     `overrides` (`--policy.*` flags) come last and change the loaded config."""

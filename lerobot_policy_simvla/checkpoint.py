@@ -62,8 +62,9 @@ def load_config(path: Path) -> SimVLAConfig:
         ) from e
 
 
-def load_weights(policy: torch.nn.Module, file: Path, strict: bool = True) -> None:
-    """Load model.safetensors, turning every way it can fail into an error that names the problem."""
+def load_weights(policy: torch.nn.Module, file: Path, strict: bool = True, adapt=None) -> None:
+    """Load model.safetensors, turning every way it can fail into an error that names the problem.
+    `adapt(weights) -> weights` runs in between (a fine-tune onto another embodiment: embodiment.py)."""
     if not file.is_file():
         raise FileNotFoundError(f"weights file {file} not found")
     try:
@@ -72,6 +73,8 @@ def load_weights(policy: torch.nn.Module, file: Path, strict: bool = True) -> No
         raise ValueError(
             f"{file} is truncated or corrupt ({e}); re-download or re-save the checkpoint"
         ) from e
+    if adapt is not None:
+        weights = adapt(weights)
     try:
         missing, unexpected = policy.load_state_dict(weights, strict=False)
     except RuntimeError as e:  # size mismatches

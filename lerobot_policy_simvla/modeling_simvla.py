@@ -34,6 +34,7 @@ from .checkpoint import (
 from .compat import add_to_model_card, save_base_policy
 from .configuration_simvla import SimVLAConfig
 from .cuda_graph import CUDAGraphed
+from .embodiment import adapt_weights, follow_the_dataset, is_fine_tune
 from .inputs import InputPreparer, ModelInputs, views_to_pixels
 from .processor_simvla import check_saved_processors
 from .vlm import VLMBackbone, load_backbone, load_tokenizer
@@ -410,10 +411,13 @@ class SimVLAPolicy(PreTrainedPolicy):
         force_download: bool = False,
         local_files_only: bool = False,
         token=None,
+        dataset_meta=None,
         **kwargs,
     ) -> "SimVLAPolicy":
         """Load a checkpoint dir or hub repo. Unlike LeRobot's default (strict=False, warnings), missing,
-        unexpected or mis-shaped weights raise; pass strict=False to load partially on purpose."""
+        unexpected or mis-shaped weights raise; pass strict=False to load partially on purpose.
+        `dataset_meta` (lerobot-train --policy.path): a fine-tune, which may move the checkpoint onto another
+        robot's state, action, cameras and chunk_size (embodiment.py); without it, the checkpoint must fit."""
         path = resolve_checkpoint_dir(
             pretrained_name_or_path,
             revision=revision,
@@ -422,10 +426,40 @@ class SimVLAPolicy(PreTrainedPolicy):
             local_files_only=local_files_only,
             token=token,
         )
-        config = config or load_config(path)
-        check_saved_processors(path, config)  # lerobot-eval loads them next, without any check of its own
-        policy = cls(config, vlm_dir=vlm_dir_of(path))
-        load_weights(policy, path / "model.safetensors", strict=strict)
+        saved, config = load_config(path), config or load_config(path)
+        fine_tune = is_fine_tune(dataset_meta)
+        new_layout = follow_the_dataset(config, saved, dataset_meta) if fine_tune else None
+        check_same_model(config, saved, fine_tune)
+        check_saved_processors(path, saved)  # lerobot-eval loads them next, without any check of its own
+        policy = cls(config, vlm_dir=vlm_dir_of(path), dataset_meta=dataset_meta if fine_tune else None)
+
+        def adapt(weights):
+            weights, notes = adapt_weights(weights, policy.state_dict(), saved, config)
+            logger.warning(
+                "fine-tuning onto a new embodiment (%s): %s; every other tensor is the checkpoint's",
+                new_layout,
+                "; ".join(notes),
+            )
+            return weights
+
+        load_weights(policy, path / "model.safetensors", strict=strict, adapt=adapt if new_layout else None)
         policy.to(config.device)
         policy.eval()
         return policy
+
+
+def check_same_model(config: SimVLAConfig, saved: SimVLAConfig, fine_tune: bool) -> None:
+    """What a loaded checkpoint cannot change: its backbone (its weights are in the checkpoint) and, except
+    in a fine-tune, its chunk_size (the context's position embeddings follow the H action positions)."""
+    if config.vlm_model_name != saved.vlm_model_name:
+        raise ValueError(
+            f"vlm_model_name={config.vlm_model_name!r}, but this checkpoint's VLM is "
+            f"{saved.vlm_model_name!r} (its weights are in the checkpoint): drop --policy.vlm_model_name, or "
+            "train another backbone from scratch with --policy.type=simvla"
+        )
+    if not fine_tune and config.chunk_size != saved.chunk_size:
+        raise ValueError(
+            f"chunk_size={config.chunk_size}, but this checkpoint was trained with {saved.chunk_size}: its "
+            "position embeddings fit that horizon. Change --policy.n_action_steps instead, or fine-tune "
+            "with lerobot-train --policy.path=<checkpoint> --policy.chunk_size=N"
+        )

@@ -1,6 +1,7 @@
 """Shared fixtures: tiny VLMs of the real architectures and small LeRobot datasets, all built offline."""
 
 import os
+import platform
 import subprocess
 import sys
 from pathlib import Path
@@ -19,6 +20,31 @@ def fresh_torch_compile():
     """Each test compiles from scratch: dynamo's recompile limit (8 per code object) counts across the tests
     of one process, and many tests build policies that compile the same `SimVLA.sample_actions`."""
     torch.compiler.reset()
+
+
+def cpu_kind() -> str:
+    """The CPU's vendor and torch's kernel level (AVX2, AVX512, ...). Float results are bit-reproducible on
+    one kind of CPU and differ in the last bits between kinds: another kernel rounds differently."""
+    try:
+        with open("/proc/cpuinfo") as info:
+            vendor = next(line.split(":")[1].strip() for line in info if line.startswith("vendor_id"))
+    except (OSError, StopIteration):
+        vendor = platform.processor() or platform.machine()
+    return f"{vendor}-{torch.backends.cpu.get_cpu_capability()}"
+
+
+def assert_pinned(actual: torch.Tensor, file: Path, key: str) -> None:
+    """`actual` equals tensor `key` of the pinned safetensors `file` bit for bit on the kind of CPU the pin
+    was made on (its metadata "cpu"), and within float rounding (1e-5) on any other kind."""
+    from safetensors import safe_open
+
+    with safe_open(file, "pt") as f:
+        pinned, pinned_on = f.get_tensor(key), (f.metadata() or {}).get("cpu")
+    if pinned_on == cpu_kind():
+        assert torch.equal(actual, pinned), f"{key} differs from its pin {file.name}"
+    else:  # pinned elsewhere: a code change that moves the numbers by more than rounding still fails
+        diff = (actual - pinned).abs().max().item()
+        assert diff <= 1e-5, f"{key} differs from {file.name} (pinned on {pinned_on}) by {diff}"
 
 
 @pytest.fixture(scope="session")
@@ -106,7 +132,7 @@ def tiny_policy_flags(vlm_dir: Path) -> list[str]:
 
 
 def run_cli(
-    name: str, *args: str, timeout: int = 900, check: bool = True, env=None
+    name: str, *args: str, timeout: int = 900, check: bool = True, env=None, cwd=None
 ) -> subprocess.CompletedProcess:
     """Run a real lerobot console script (lerobot-train, lerobot-eval) from this venv."""
     proc = subprocess.run(
@@ -115,6 +141,7 @@ def run_cli(
         text=True,
         timeout=timeout,
         env={**os.environ, **(env or {})},
+        cwd=cwd,
     )
     if check and proc.returncode != 0:
         raise AssertionError(

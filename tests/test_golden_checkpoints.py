@@ -2,6 +2,12 @@
 in today's format, with the actions it predicts for a fixed observation and noise. Every later change must
 keep them bit-identical; re-pin a fixture only with the reason written here.
 
+Each variant's `expected_actions.safetensors` was pinned on a Xeon with AMX. Float results differ in the last
+bits between kinds of CPU, so `expected_actions.<cpu kind>.safetensors` pins the same observation and noise
+on another kind (its metadata names the kind and the code: AuthenticAMD-AVX2, at 331c418, when a session
+first ran on an AMD EPYC). A pin of this machine's kind is checked bit for bit; without one, the reference
+pin within float rounding (conftest.assert_pinned).
+
 History: made at commit 2af1acd (before the model moved into `SimVLAPolicy.model`), loaded since with the
 weight-name mapping of that time and its actions checked unchanged; converted to today's names by loading
 and re-saving (weights, config.json without the pre-release `compile_head`; processors and vlm/ unchanged)
@@ -12,6 +18,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import assert_pinned, cpu_kind
 from safetensors.torch import load_file
 
 from lerobot_policy_simvla import SimVLAPolicy
@@ -26,14 +33,16 @@ def test_golden_checkpoint_predicts_the_same_actions(variant):
     from lerobot.policies.factory import make_pre_post_processors
 
     path = FIXTURES / variant
-    expected = load_file(path / "expected_actions.safetensors")
+    pin = path / f"expected_actions.{cpu_kind()}.safetensors"
+    pin = pin if pin.exists() else path / "expected_actions.safetensors"
+    expected = load_file(pin)
     policy = SimVLAPolicy.from_pretrained(path)  # strict: every weight must land
     assert int(policy.training_forward_passes) == 7
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(path))
     obs = {k: v for k, v in expected.items() if k.startswith("observation.")} | {"task": TASKS}
     actions = policy.predict_action_chunk(pre(obs), noise=expected["noise"])
-    assert torch.equal(actions, expected["actions"])
-    assert torch.equal(post(actions), expected["unnormalized"])
+    assert_pinned(actions, pin, "actions")
+    assert_pinned(post(actions), pin, "unnormalized")
 
 
 def test_processors_rebuilt_from_the_config_equal_the_saved_ones(tmp_path):

@@ -30,33 +30,41 @@ class ModelInputs:
     input_ids: Tensor  # (B, L) instruction tokens, padded to L = tokenizer_max_length
     text_mask: Tensor | None  # (B, L) True = a real token; None = pads attended too (mask_padding=False)
     state: Tensor  # (B, d_s) normalised proprio
+    actions: Tensor | None = None  # training target (B, H, d_a), normalised; None at inference
+    action_is_pad: Tensor | None = None  # (B, H) True past the episode end; None = no padding
 
 
 class InputPreparer:
     def __init__(self, config: SimVLAConfig, tokenizer):
         self.config, self.tokenizer = config, tokenizer
         self._token_cache: dict[str, tuple[list[int], list[int]]] = {}
+        self._batch_tokens: tuple = (None, None, None)  # (tasks and device, ids, mask) of the last batch
 
-    def __call__(self, batch: dict) -> ModelInputs:
+    def __call__(self, batch: dict, targets: bool = False) -> ModelInputs:
+        """`targets` (training): the action chunk too, its values read back with the observation's, once."""
         state = self._state(batch)
         b, c = state.shape[0], self.config
         self._check_cameras(batch)
         given = {key: self._view(key, batch[key], b) for key in c.views if key in batch}
-        check_values({c.state_key: state}, given)
+        actions, is_pad = self._actions(batch, b) if targets else (None, None)
+        check_values({c.state_key: state} | ({"action": actions} if targets else {}), given)
         if c.authors_resize_via is not None:
             given = {k: authors_pixel_path(v, c.authors_resize_via, c.image_size) for k, v in given.items()}
         views = [given.get(key) for key in c.views]  # None: a blank slot
-        real = [v is not None for v in views]
-        image_mask = None if all(real) else torch.tensor(real, device=state.device).expand(b, -1)
+        image_mask = None
+        if None in views:  # made on the device (no host data to copy): False in the blank slots
+            image_mask = state.new_ones(b, len(views), dtype=torch.bool)
+            for i in (i for i, v in enumerate(views) if v is None):
+                image_mask[:, i] = False
         input_ids, text_mask = self._tokenize(batch.get("task"), b, state.device)
-        return ModelInputs(tuple(views), image_mask, input_ids, text_mask if c.mask_padding else None, state)
+        text_mask = text_mask if c.mask_padding else None
+        return ModelInputs(tuple(views), image_mask, input_ids, text_mask, state, actions, is_pad)
 
-    def actions(self, batch: dict, batch_size: int) -> tuple[Tensor, Tensor | None]:
+    def _actions(self, batch: dict, batch_size: int) -> tuple[Tensor, Tensor | None]:
         """The training target: normalised action chunk (B, H, d_a) and its padding mask (B, H) or None."""
         if "action" not in batch:
             raise KeyError(f"batch has no 'action' (the training target); keys: {sorted(batch)}")
         actions = float_tensor("action", batch["action"])
-        check_values({"action": actions}, {})
         expected = (batch_size, self.config.chunk_size, self.config.action_dim)
         if tuple(actions.shape) != expected:
             raise ValueError(
@@ -134,8 +142,15 @@ class InputPreparer:
                 f"task[{not_text}] is {tasks[not_text]!r}, not a string: every sample needs its instruction "
                 "(for samples that have none, pass --policy.default_task's text in their place)"
             )
-        ids, masks = zip(*(self._tokenize_one(t) for t in tasks), strict=True)
-        return torch.tensor(ids, device=device), torch.tensor(masks, device=device, dtype=torch.bool)
+        key = (tuple(tasks), device)
+        if self._batch_tokens[0] != key:  # a new instruction: the ids go to the device once, not every chunk
+            ids, masks = zip(*(self._tokenize_one(t) for t in tasks), strict=True)
+            ids, masks = (
+                torch.tensor(ids, device=device),
+                torch.tensor(masks, device=device, dtype=torch.bool),
+            )
+            self._batch_tokens = (key, ids, masks)
+        return self._batch_tokens[1:]
 
     def _tokenize_one(self, task: str) -> tuple[list[int], list[int]]:
         """Tokenised once per distinct instruction (cached); a truncation is logged once per instruction."""
@@ -173,9 +188,20 @@ class InputPreparer:
         return self._token_cache[task]
 
 
-def views_to_pixels(views: tuple[Tensor | None, ...], config: SimVLAConfig) -> Tensor:
+def image_stats(config: SimVLAConfig) -> tuple[Tensor, Tensor]:
+    """The image mean and std of the config as (1, 1, 3, 1, 1) float32 tensors (the model keeps them on its
+    device: SimVLA.constants)."""
+    return tuple(
+        torch.tensor(v, dtype=torch.float32).view(1, 1, 3, 1, 1)
+        for v in (config.image_mean, config.image_std)
+    )
+
+
+def views_to_pixels(
+    views: tuple[Tensor | None, ...], config: SimVLAConfig, mean: Tensor, std: Tensor
+) -> Tensor:
     """(B, V, 3, S, S) VLM input: each view resized to image_size, a blank slot all zeros, then the image
-    mean/std. Runs inside the model (and its compiled graph), on the device."""
+    `mean` / `std` (1, 1, 3, 1, 1). Runs inside the model (and its compiled graph), on the device."""
     size = (config.image_size, config.image_size)
 
     def resize(v: Tensor) -> Tensor:
@@ -187,8 +213,6 @@ def views_to_pixels(views: tuple[Tensor | None, ...], config: SimVLAConfig) -> T
     shown = next(v for v in views if v is not None)
     blank = shown.new_zeros(shown.shape[0], 3, *size)
     images = torch.stack([blank if v is None else resize(v) for v in views], dim=1)
-    mean = torch.tensor(config.image_mean, device=images.device).view(1, 1, 3, 1, 1)
-    std = torch.tensor(config.image_std, device=images.device).view(1, 1, 3, 1, 1)
     return (images - mean) / std
 
 

@@ -35,7 +35,7 @@ from .compat import add_to_model_card, save_base_policy
 from .configuration_simvla import SimVLAConfig
 from .cuda_graph import CUDAGraphed
 from .embodiment import adapt_weights, follow_the_dataset, is_fine_tune
-from .inputs import InputPreparer, ModelInputs, views_to_pixels
+from .inputs import InputPreparer, ModelInputs, image_stats, views_to_pixels
 from .processor_simvla import check_saved_processors
 from .vlm import VLMBackbone, load_backbone, load_tokenizer
 
@@ -71,6 +71,22 @@ def head_from_config(config: SimVLAConfig, context_dim: int) -> ActionHead:
     )
 
 
+class DeviceConstants(nn.Module):
+    """The predict path's constants as non-persistent buffers (never in a checkpoint): made once, they follow
+    `.to(device)`, so no chunk copies them from the host, but keep float32 under `.to(bfloat16)` (bf16
+    inference casts the weights; the Euler times and the image statistics stay exact)."""
+
+    def __init__(self, **values: Tensor):
+        super().__init__()
+        for name, value in values.items():
+            self.register_buffer(name, value, persistent=False)
+
+    def _apply(self, fn, recurse=True):
+        for name, buf in self._buffers.items():
+            self._buffers[name] = buf.to(fn(buf).device)  # the device of fn's result, never its dtype
+        return self
+
+
 class SimVLA(nn.Module):
     """VLM encoder E_φ + action head v_θ, trained by flow matching (§3.1) and sampled with Euler steps."""
 
@@ -79,6 +95,13 @@ class SimVLA(nn.Module):
         self.config = config
         self.vlm = vlm
         self.head = head_from_config(config, context_dim=vlm.hidden_size)
+        dt = -1.0 / config.num_inference_steps
+        mean, std = image_stats(config)
+        self.constants = DeviceConstants(
+            image_mean=mean,
+            image_std=std,
+            euler_times=torch.tensor([1.0 + k * dt for k in range(config.num_inference_steps)]),  # 1 … −dt
+        )
         if config.freeze_vlm:
             vlm.requires_grad_(False)
         if config.gradient_checkpointing:
@@ -97,7 +120,8 @@ class SimVLA(nn.Module):
     def observe(self, inputs: ModelInputs) -> ObservationContext:
         """Once per chunk: the views resized and normalised, Z_t from the VLM, then the head's context. The
         VLM keeps activations for backward only if some VLM weight trains."""
-        images = views_to_pixels(inputs.views, self.config)  # (B, V, 3, S, S)
+        c = self.constants
+        images = views_to_pixels(inputs.views, self.config, c.image_mean, c.image_std)  # (B, V, 3, S, S)
         vlm_trains = torch.is_grad_enabled() and any(p.requires_grad for p in self.vlm.parameters())
         with torch.set_grad_enabled(vlm_trains):
             z, z_mask = self.vlm(images, inputs.image_mask, inputs.input_ids, inputs.text_mask)
@@ -119,13 +143,21 @@ class SimVLA(nn.Module):
         return fm.masked_mse(v, fm.target_velocity(actions, noise), is_pad, reduction)
 
     def sample_actions(self, inputs: ModelInputs, noise: Tensor, **rtc) -> Tensor:
-        """Observe once, then integrate from noise (B, H, d_a) at t = 1 to normalised actions at t = 0.
-        `rtc`: LeRobot's Real-Time Chunking arguments of euler_integrate (guidance toward the previous
-        chunk's leftover); the flow convention (x_t = t·ε + (1 − t)·x, v = ε − x) is the one it assumes."""
+        """Observe once, then Euler steps x ← x + dt·v(x, t) from noise (B, H, d_a) at t = 1 to normalised
+        actions at t = 0, dt = −1/steps. The times are a device constant: no step copies one from the host.
+        `rtc`: LeRobot's Real-Time Chunking arguments; with an RTC processor, LeRobot's euler_integrate runs
+        the steps (its guidance toward the previous chunk's leftover assumes the same flow convention)."""
         ctx = self.observe(inputs)
-        return euler_integrate(
-            lambda x, t: self.inference_velocity(ctx, x, t), noise, self.config.num_inference_steps, **rtc
-        )
+
+        def velocity(x, t):
+            return self.inference_velocity(ctx, x, t)
+
+        if rtc.get("rtc_processor") is not None:
+            return euler_integrate(velocity, noise, self.config.num_inference_steps, **rtc)
+        x, dt = noise, -1.0 / self.config.num_inference_steps
+        for t in self.constants.euler_times:
+            x = x + dt * velocity(x, t.expand(x.shape[0]))
+        return x
 
 
 def fsdp_wrap_units(model: SimVLA) -> list[str]:
@@ -164,6 +196,10 @@ class SimVLAPolicy(PreTrainedPolicy):
         # Training forward passes so far: saved with the weights, it drives vlm_freeze_steps and makes the
         # training noise a function of (train_seed, count, rank): a resumed run continues the same trajectory.
         self.register_buffer("training_forward_passes", torch.zeros((), dtype=torch.long))
+        # Its value on the host, read from the tensor once after building or loading, then counted beside it:
+        # a training step reads nothing back for the schedule or the seeds.
+        self._passes: int | None = None
+        self.register_load_state_dict_post_hook(lambda policy, _: setattr(policy, "_passes", None))
         self._trains_outside_freeze: set[str] | None = None  # recorded at the first training forward
         self._optimizer_has_vlm_group = False  # get_optim_params was called
         self._warned_vlm_lr = self._announced_precision = False
@@ -221,18 +257,18 @@ class SimVLAPolicy(PreTrainedPolicy):
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         """Flow-matching loss; in training, with the freeze schedule and the per-step RNG applied."""
         self._refuse_if_inference_only("train")
-        inputs = self.prepare_inputs(batch)
-        actions, is_pad = self.prepare_inputs.actions(batch, inputs.state.shape[0])
+        inputs = self.prepare_inputs(batch, targets=True)
         with self._training_precision(inputs.state.device):
             if not self.training:
-                loss = self.model.loss(inputs, actions, is_pad, reduction)
+                loss = self.model.loss(inputs, inputs.actions, inputs.action_is_pad, reduction)
             else:
                 self._warn_once_if_the_vlm_lr_group_is_missing()
                 self._apply_freeze_schedule()
                 with self._step_rng():
-                    loss = self.model.loss(inputs, actions, is_pad, reduction)
+                    loss = self.model.loss(inputs, inputs.actions, inputs.action_is_pad, reduction)
                 self.training_forward_passes += 1
-        return loss, ({"loss": loss.item()} if reduction == "mean" else {})
+                self._passes = self._forward_passes() + 1
+        return loss, {}  # lerobot-train logs the loss it is returned (reading it is the step's one sync)
 
     def predict_action_chunk(
         self,
@@ -329,8 +365,13 @@ class SimVLAPolicy(PreTrainedPolicy):
         rank = torch.distributed.get_rank() if torch.distributed.is_initialized() else 0
         device = self.training_forward_passes.device
         with torch.random.fork_rng(devices=[device.index or 0] if device.type == "cuda" else []):
-            torch.manual_seed(hash((self.config.train_seed, int(self.training_forward_passes), rank)) % 2**63)
+            torch.manual_seed(hash((self.config.train_seed, self._forward_passes(), rank)) % 2**63)
             yield
+
+    def _forward_passes(self) -> int:
+        if self._passes is None:
+            self._passes = int(self.training_forward_passes)
+        return self._passes
 
     def _noise_source(self, device) -> torch.Generator | None:
         """None: the global torch RNG (lerobot's --seed seeds it); noise_seed: the same noise each episode."""
@@ -358,7 +399,7 @@ class SimVLAPolicy(PreTrainedPolicy):
             return
         if self._trains_outside_freeze is None:
             self._trains_outside_freeze = {n for n, p in self.model.named_parameters() if p.requires_grad}
-            if self.training_forward_passes >= self.config.vlm_freeze_steps:
+            if self._forward_passes() >= self.config.vlm_freeze_steps:
                 # LeRobot loads a resumed run and a fine-tune's --policy.path the same way: the count
                 # must continue for --resume to be exact, so a fine-tune starts past its window.
                 logger.warning(
@@ -366,10 +407,10 @@ class SimVLAPolicy(PreTrainedPolicy):
                     "passes, and the count continues over the checkpoint's life (so --resume is exact). To "
                     "freeze again when fine-tuning from it, set --policy.vlm_freeze_steps=%d",
                     self.config.vlm_freeze_steps,
-                    int(self.training_forward_passes),
-                    int(self.training_forward_passes) + self.config.vlm_freeze_steps,
+                    self._forward_passes(),
+                    self._forward_passes() + self.config.vlm_freeze_steps,
                 )
-        in_window = bool(self.training_forward_passes < self.config.vlm_freeze_steps)
+        in_window = self._forward_passes() < self.config.vlm_freeze_steps
         for name, p in self.model.named_parameters():
             encoder_decoder = name.startswith(("head.action_encoder.", "head.action_decoder."))
             p.requires_grad_(name in self._trains_outside_freeze and (encoder_decoder or not in_window))

@@ -102,7 +102,7 @@ def full_image_positions(embeddings: nn.Module, pixels: torch.Tensor) -> torch.T
     side, grid = pixels.shape[-1] // embeddings.patch_size, embeddings.num_patches_per_side
     device = pixels.device
     boundaries = torch.arange(1 / grid, 1.0, 1 / grid, device=device)
-    step = 1.0 / torch.tensor(float(side), device=device)
+    step = 1.0 / torch.full((), float(side), device=device)  # a fill on the device, no host copy
     coords = (torch.arange(side, device=device, dtype=torch.float32) * step).clamp(max=1.0 - 1e-6)
     buckets = torch.bucketize(coords.to(pixels.dtype), boundaries, right=True)
     return (buckets[:, None] * grid + buckets[None, :]).flatten()  # (side²,), row-major like the patches

@@ -10,7 +10,7 @@ from conftest import make_batch, make_config, render_card, run_cli, tiny_policy_
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
 from lerobot_policy_simvla import SimVLAPolicy, modeling_simvla
-from lerobot_policy_simvla.inputs import views_to_pixels
+from lerobot_policy_simvla.inputs import image_stats, views_to_pixels
 
 
 def tiny_policy(vlm_dir, **overrides) -> SimVLAPolicy:
@@ -120,7 +120,7 @@ def test_absent_views_are_blank_and_masked_out_of_the_vlm(tiny_smolvlm, monkeypa
     inputs = policy.prepare_inputs(batch)  # image2 absent, the placeholder always
     assert inputs.image_mask.tolist() == [[True, False, False]] * 2
     # The VLM's tokens for the present view and the text do not depend on what the blank views hold.
-    vlm, images = policy.model.vlm, views_to_pixels(inputs.views, policy.config)
+    vlm, images = policy.model.vlm, views_to_pixels(inputs.views, policy.config, *image_stats(policy.config))
     noisy = images.clone()
     noisy[:, 1:] = torch.randn_like(noisy[:, 1:])
     z, mask = vlm(images, inputs.image_mask, inputs.input_ids, inputs.text_mask)
@@ -132,7 +132,7 @@ def test_absent_views_are_blank_and_masked_out_of_the_vlm(tiny_smolvlm, monkeypa
     noise = torch.randn(2, policy.config.chunk_size, policy.config.action_dim)
     with torch.no_grad():
         actions = policy.model.sample_actions(inputs, noise)
-        monkeypatch.setattr(modeling_simvla, "views_to_pixels", lambda views, config: noisy)
+        monkeypatch.setattr(modeling_simvla, "views_to_pixels", lambda views, config, mean, std: noisy)
         assert torch.allclose(policy.model.sample_actions(inputs, noise), actions, atol=1e-5)
 
 

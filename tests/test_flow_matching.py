@@ -1,7 +1,8 @@
 import pytest
 import torch
-from lerobot.policies.common.flow_matching import euler_integrate
+from conftest import make_batch, make_config
 
+from lerobot_policy_simvla import SimVLAPolicy
 from lerobot_policy_simvla import flow_matching as fm
 from lerobot_policy_simvla.action_head import time_embedding
 
@@ -19,17 +20,21 @@ def test_interpolation_endpoints_and_target():
 
 
 @pytest.mark.parametrize("steps", [1, 3, 10])
-def test_euler_integrates_a_constant_field_exactly(steps):
+def test_euler_integrates_a_constant_field_exactly(tiny_smolvlm, steps):
+    """SimVLA's own Euler loop (sample_actions, without RTC): `steps` calls at t = 1, …, 1/steps."""
+    policy = SimVLAPolicy(make_config(tiny_smolvlm, num_inference_steps=steps)).eval()
     x, eps = torch.randn(2, 10, 7), torch.randn(2, 10, 7)
     calls = []
 
-    def velocity(x_t, t):
+    def velocity(ctx, x_t, t):
         calls.append(t.clone())
         return eps - x
 
-    out = euler_integrate(velocity, eps.clone(), steps)
+    policy.model.inference_velocity = velocity
+    with torch.no_grad():
+        out = policy.model.sample_actions(policy.prepare_inputs(make_batch()), eps.clone())
     assert torch.allclose(out, x, atol=1e-5)
-    assert len(calls) == steps
+    assert len(calls) == steps and all(c.shape == (2,) for c in calls)
     assert torch.allclose(torch.stack([c[0] for c in calls]), torch.linspace(1, 1 / steps, steps))
 
 

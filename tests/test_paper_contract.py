@@ -12,7 +12,7 @@ from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature
 
 from lerobot_policy_simvla import SimVLAConfig, SimVLAPolicy, make_simvla_pre_post_processors
 from lerobot_policy_simvla.action_head import Block
-from lerobot_policy_simvla.inputs import InputPreparer, views_to_pixels
+from lerobot_policy_simvla.inputs import InputPreparer, image_stats, views_to_pixels
 from lerobot_policy_simvla.modeling_simvla import head_from_config
 
 # field: (paper default, source: §/Table of the paper, or "authors" where only their code says it)
@@ -194,7 +194,7 @@ def test_images_are_resized_to_384_bilinear_and_imagenet_normalised(tiny_smolvlm
     inputs = prepare(
         {"observation.images.image": image, "observation.state": torch.zeros(1, 8), "task": ["pick"]}
     )
-    images = views_to_pixels(inputs.views, config)
+    images = views_to_pixels(inputs.views, config, *image_stats(config))
     resized = torch.nn.functional.interpolate(image, size=(384, 384), mode="bilinear", antialias=True)
     mean = torch.tensor((0.485, 0.456, 0.406)).view(1, 3, 1, 1)
     std = torch.tensor((0.229, 0.224, 0.225)).view(1, 3, 1, 1)

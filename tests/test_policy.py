@@ -7,7 +7,7 @@ import torch
 from conftest import make_batch, make_config
 
 from lerobot_policy_simvla import SimVLAPolicy
-from lerobot_policy_simvla.inputs import views_to_pixels
+from lerobot_policy_simvla.inputs import image_stats, views_to_pixels
 from lerobot_policy_simvla.processor_simvla import make_simvla_pre_post_processors
 
 
@@ -207,7 +207,7 @@ def test_florence2_backbone_trains_one_step(tiny_florence2, conditioning):
     loss, info = policy.forward(make_batch())
     loss.backward()
     opt.step()
-    assert torch.isfinite(loss) and info["loss"] > 0
+    assert torch.isfinite(loss) and loss.item() > 0 and info == {}  # lerobot-train logs the loss itself
     changed = {n for n, p in policy.named_parameters() if not torch.equal(before[n], p)}
     assert any(n.startswith("model.vlm.vision_tower") for n in changed)
     assert any(n.startswith("model.vlm.encoder") for n in changed)
@@ -224,7 +224,7 @@ def test_text_padding_is_masked_in_a_bidirectional_vlm(tiny_florence2, mask_padd
     _, text_mask = policy.prepare_inputs._tokenize(make_batch()["task"], 2, "cpu")
     ids2 = inputs.input_ids.clone()
     ids2[~text_mask] = 5  # other pad ids
-    images = views_to_pixels(inputs.views, policy.config)
+    images = views_to_pixels(inputs.views, policy.config, *image_stats(policy.config))
     z, _ = policy.model.vlm(images, inputs.image_mask, inputs.input_ids, inputs.text_mask)
     z2, _ = policy.model.vlm(images, inputs.image_mask, ids2, inputs.text_mask)
     n_img = z.shape[1] - text_mask.shape[1]
@@ -260,7 +260,11 @@ def test_invalid_views_are_masked_out(policy):
     """Valid views form a prefix; an invalid view's pixels cannot reach the other tokens."""
     batch = make_batch()
     inputs = policy.prepare_inputs(batch)
-    images, ids, mask = views_to_pixels(inputs.views, policy.config), inputs.input_ids, inputs.text_mask
+    images, ids, mask = (
+        views_to_pixels(inputs.views, policy.config, *image_stats(policy.config)),
+        inputs.input_ids,
+        inputs.text_mask,
+    )
     view_mask = torch.tensor([[True, True], [True, False]])
     z, z_mask = policy.model.vlm(images, view_mask, ids, mask)
     other = images.clone()
@@ -287,7 +291,7 @@ def test_authors_pixel_path_is_pils_two_step_resize(tiny_smolvlm):
         assert torch.equal(out, torch.from_numpy(expected.copy()).permute(2, 0, 1).float() / 255)
     batch = make_batch(size=256) | {"observation.images.image": frames.float() / 255}
     authors, plain = (
-        views_to_pixels(p.prepare_inputs(batch).views, p.config)
+        views_to_pixels(p.prepare_inputs(batch).views, p.config, *image_stats(p.config))
         for p in (
             SimVLAPolicy(make_config(tiny_smolvlm, authors_resize_via=224)),
             SimVLAPolicy(make_config(tiny_smolvlm)),
@@ -329,9 +333,8 @@ def test_the_training_loss_masks_padding_and_reduces_per_sample(policy):
 
 
 def test_the_model_loss_is_a_mean_by_default(policy):
-    inputs = policy.prepare_inputs(make_batch())
-    actions, is_pad = policy.prepare_inputs.actions(make_batch(), 2)
-    assert policy.model.loss(inputs, actions, is_pad).shape == ()
+    inputs = policy.prepare_inputs(make_batch(), targets=True)
+    assert policy.model.loss(inputs, inputs.actions, inputs.action_is_pad).shape == ()
 
 
 def test_training_forward_passes_count_one_per_training_forward(tiny_smolvlm):
@@ -488,8 +491,8 @@ def test_loss_equals_a_hand_computation_at_a_fixed_noise_and_time(tiny_smolvlm, 
     policy = SimVLAPolicy(make_config(tiny_smolvlm, dtype="float32")).eval()  # dropout off
     batch = make_batch()
     batch["action_is_pad"][:, -3:] = True
-    inputs = policy.prepare_inputs(batch)
-    x, is_pad = policy.prepare_inputs.actions(batch, 2)
+    inputs = policy.prepare_inputs(batch, targets=True)
+    x, is_pad = inputs.actions, inputs.action_is_pad
     eps = torch.randn(x.shape, generator=torch.Generator().manual_seed(1))
     t = torch.tensor([0.3, 0.8])
     monkeypatch.setattr(torch, "randn_like", lambda like, **kw: eps.clone())

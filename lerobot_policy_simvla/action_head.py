@@ -89,7 +89,11 @@ class Block(nn.Module):
                 Attention(dim, num_heads, dropout, cross=True),
             )
 
-    def forward(self, x, key_mask=None, prefix_kv=None, context=None, context_mask=None):
+    def forward(self, x, key_mask=None, prefix_kv=None, context=None, context_mask=None, prefix=False):
+        """`prefix=True`: the prefix cache's context stream (`prefix_forward`), through the block's own call
+        so that wrappers of the block (FSDP2's unsharding of its weights) apply to it too."""
+        if prefix:
+            return self.prefix_forward(x, key_mask)
         x = x + self.attn(self.norm1(x), key_mask=key_mask, prefix_kv=prefix_kv)
         if context is not None:
             x = x + self.cross_attn(self.norm_cross(x), key_mask=context_mask, context=context)
@@ -221,7 +225,7 @@ class ActionHead(nn.Module):
         if not self.context_attends_actions:  # the prefix cache: the context stream once, keep its (k, v)
             ctx.prefix_kv, h = [], tokens
             for blk in self.blocks:
-                h, kv = self._call_block(blk.prefix_forward, h, key_mask=z_mask)
+                h, kv = self._call_block(blk, h, key_mask=z_mask, prefix=True)
                 ctx.prefix_kv.append(kv)
         return ctx
 

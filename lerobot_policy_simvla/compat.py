@@ -1,13 +1,21 @@
-"""Every place LeRobot 0.6.1 (PyPI) and LeRobot main (the next release) differ for this plugin.
+"""Every place LeRobot 0.6.1 (PyPI) and LeRobot main (the next release) differ for this plugin, and the
+torch releases pyproject admits.
 
 Each difference is detected by capability (a signature, an attribute), never by the version string, and
-each comment names the LeRobot that needs the branch. tests/test_lerobot_versions.py pins what is read here.
+each comment names the LeRobot (or torch) that needs the branch. tests/test_lerobot_versions.py pins what is
+read here.
 """
 
 import functools
 import inspect
 
+import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
+
+# torch >= 2.8: `torch.compiler.nested_compile_region` (the compiled sample_actions compiles the velocity once
+# and reuses it for every Euler step). torch 2.7 lacks it: the velocity stays a plain method there, and
+# torch.compile unrolls the Euler steps (the same actions, a longer compile).
+nested_compile_region = getattr(torch.compiler, "nested_compile_region", lambda fn: fn)
 
 # 0.6.1: `_save_pretrained(save_directory, state_dict=None)` (train passes an FSDP-gathered state dict).
 # main: `_save_pretrained(save_directory)`: the base gathers a sharded model itself and writes on rank 0.

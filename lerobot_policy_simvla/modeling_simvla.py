@@ -31,7 +31,7 @@ from .checkpoint import (
     resolve_checkpoint_dir,
     vlm_dir_of,
 )
-from .compat import add_to_model_card, save_base_policy
+from .compat import add_to_model_card, nested_compile_region, save_base_policy
 from .configuration_simvla import SimVLAConfig
 from .cuda_graph import CUDAGraphed
 from .embodiment import adapt_weights, follow_the_dataset, is_fine_tune
@@ -111,7 +111,7 @@ class SimVLA(nn.Module):
         if config.cuda_graph:
             self.inference_velocity = CUDAGraphed(self.head.velocity, self.head)
 
-    @torch.compiler.nested_compile_region
+    @nested_compile_region
     def velocity(self, ctx: ObservationContext, x_t: Tensor, t: Tensor) -> Tensor:
         """What each Euler step of a predicted chunk calls (or its CUDA-graph replay, cuda_graph): in the
         compiled sample_actions, one region compiled once and reused by every step, not unrolled 10 times."""

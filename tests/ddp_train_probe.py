@@ -1,11 +1,13 @@
 """Test helper (not a test): one rank of a multi-process `lerobot-train`, dumping what that rank trained.
 
     torchrun --standalone --nproc_per_node=2 tests/ddp_train_probe.py --probe_out=DIR [--probe_no_grad_sync] \
-        <lerobot-train flags>
+        [--probe_dump_before=0,2] <lerobot-train flags>
 
 Runs LeRobot's own `lerobot_train.main()` in this process, unchanged, with two read-only hooks:
   * `make_policy` (every rank calls it once) is wrapped to keep the policy object and to record the
-    dataset `index` of every sample the policy's forward sees;
+    dataset `index` of every sample the policy's forward sees and the loss it returns;
+  * `--probe_dump_before=K,...`: before the forward of step K (so after K optimizer steps), the rank's state
+    dict goes to DIR/rank<R>_step<K>.safetensors;
   * `Accelerator.end_training` (every rank calls it as the last line of training) is wrapped to write
     this rank's full state dict to DIR/rank<R>.safetensors and the indices/step count to DIR/rank<R>.json.
 `--probe_no_grad_sync` is the negative control: after `Accelerator.prepare`, DDP's gradient all-reduce
@@ -20,10 +22,12 @@ from pathlib import Path
 
 
 def main() -> None:
-    out, no_sync, rest = None, False, []
+    out, no_sync, dump_before, rest = None, False, set(), []
     for arg in sys.argv[1:]:
         if arg.startswith("--probe_out="):
             out = Path(arg.split("=", 1)[1])
+        elif arg.startswith("--probe_dump_before="):
+            dump_before = {int(k) for k in arg.split("=", 1)[1].split(",")}
         elif arg == "--probe_no_grad_sync":
             no_sync = True
         else:
@@ -36,7 +40,7 @@ def main() -> None:
     from accelerate import Accelerator
     from lerobot.scripts import lerobot_train
 
-    captured: dict = {"indices": []}
+    captured: dict = {"indices": [], "losses": []}
     make_policy = lerobot_train.make_policy
 
     def capturing_make_policy(*args, **kwargs):
@@ -44,9 +48,13 @@ def main() -> None:
         forward = policy.forward
 
         def recording_forward(batch, *f_args, **f_kwargs):
+            if len(captured["losses"]) in dump_before:
+                save_state(policy, out / f"rank{rank()}_step{len(captured['losses'])}.safetensors")
             if "index" in batch:
                 captured["indices"].append([int(i) for i in batch["index"].flatten()])
-            return forward(batch, *f_args, **f_kwargs)
+            loss, info = forward(batch, *f_args, **f_kwargs)
+            captured["losses"].append(loss.item())
+            return loss, info
 
         policy.forward = recording_forward  # DDP calls module(...) -> this instance attribute
         captured["policy"] = policy
@@ -88,24 +96,32 @@ def main() -> None:
     raise SystemExit("lerobot-train returned without calling Accelerator.end_training")
 
 
-def dump(out: Path, captured: dict) -> None:
+def rank() -> int:
     import torch
+
+    return torch.distributed.get_rank() if torch.distributed.is_initialized() else 0
+
+
+def save_state(policy, path: Path) -> None:
     from safetensors.torch import save_file
 
-    rank = torch.distributed.get_rank() if torch.distributed.is_initialized() else 0
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_file({k: v.detach().cpu().clone().contiguous() for k, v in policy.state_dict().items()}, str(path))
+
+
+def dump(out: Path, captured: dict) -> None:
+    import torch
+
     world = torch.distributed.get_world_size() if torch.distributed.is_initialized() else 1
     policy = captured["policy"]
-    out.mkdir(parents=True, exist_ok=True)
-    save_file(
-        {k: v.detach().cpu().clone().contiguous() for k, v in policy.state_dict().items()},
-        str(out / f"rank{rank}.safetensors"),
-    )
-    (out / f"rank{rank}.json").write_text(
+    save_state(policy, out / f"rank{rank()}.safetensors")
+    (out / f"rank{rank()}.json").write_text(
         json.dumps(
             {
-                "rank": rank,
+                "rank": rank(),
                 "world_size": world,
                 "indices": captured["indices"],
+                "losses": captured["losses"],
                 "training_forward_passes": int(policy.training_forward_passes)
                 if hasattr(policy, "training_forward_passes")
                 else None,

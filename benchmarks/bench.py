@@ -54,6 +54,7 @@ import inference  # noqa: E402
 import report  # noqa: E402
 import rollout  # noqa: E402
 import torch  # noqa: E402
+import train_memory  # noqa: E402
 import training  # noqa: E402
 from common import BASELINES, CUDA_ONLY, MEMORY_OPTIONS, PAPER_DEFAULT, SIMVLA_VARIANTS, TRAIN_BATCH  # noqa: E402
 
@@ -111,6 +112,11 @@ def main(argv=None):
     parser.add_argument("--fps", type=int, default=10, help="--rollout: control rate")
     parser.add_argument("--duration", type=float, default=40.0, help="--rollout: seconds per run")
     parser.add_argument("--json", type=Path, default=None, help="also write every measurement here")
+    parser.add_argument(
+        "--tiny",
+        action="store_true",
+        help="toy size of the GPU check's dry run (train_memory.py), with --skip-train",
+    )
     args = parser.parse_args(argv)
     if args.device == "cuda" and not torch.cuda.is_available():
         parser.error("--device cuda: no CUDA device visible")
@@ -152,6 +158,9 @@ def main(argv=None):
     with tempfile.TemporaryDirectory(prefix="simvla_bench_") as tmp:
         tmp = Path(tmp)
         assets = common.build_assets(tmp)
+        if args.tiny:
+            train_memory.toy_vlms(assets)
+            train_memory.toy_heads()
         if args.fsdp:
             results = fsdp_memory.run(
                 assets, tmp, args.world_size, args.batch, args.checkpointing, args.mem_cap_gb, log
@@ -164,7 +173,8 @@ def main(argv=None):
             text = rollout.report(results, info, args.fps, args.duration)
             measured = {"rollout": {" ".join(k): v for k, v in results.items()}}
         else:
-            gemm_start = inference.gemm_gflops(args.device)
+            gemm_n = 256 if args.tiny else 2048  # a bf16 2048³ GEMM takes minutes on a CPU without bf16 units
+            gemm_start = inference.gemm_gflops(args.device, gemm_n)
             log(f"GEMM 2048³: {gemm_start}")
             train = training.run_training(jobs, args.device, assets, steps, warmup, args.mem_cap_gb, tmp, log)
             measured = {"train": {" ".join([k[0], k[1], *k[2]]): v for k, v in train.items()}}
@@ -173,7 +183,7 @@ def main(argv=None):
             else:
                 profile = [lb for lb in args.profile.split(",") if lb]
                 rows = inference.run_inference(labels, args.device, assets, repeats, log, profile)
-                gemm = {"gemm_start": gemm_start, "gemm_end": inference.gemm_gflops(args.device)}
+                gemm = {"gemm_start": gemm_start, "gemm_end": inference.gemm_gflops(args.device, gemm_n)}
                 info["load_avg_end"] = os.getloadavg()
                 text = report.speed_report(
                     rows, train, gemm, labels, info, args.device, repeats, steps, warmup, not_trained

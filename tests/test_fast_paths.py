@@ -232,6 +232,48 @@ def test_cuda_graph_replays_the_plain_path(tiny_smolvlm, variant):
     )
 
 
+def cuda_eager_and_fast_actions(vlm, **flags):
+    """On CUDA: actions of the fp32 eager policy and of one with `flags`, same weights, inputs and noise, for
+    two batches (the second one replays what the first compiled or cast)."""
+    torch.manual_seed(0)
+    eager = SimVLAPolicy(make_config(vlm, device="cuda")).cuda().eval()
+    fast = SimVLAPolicy(make_config(vlm, device="cuda", **flags)).cuda().eval()
+    fast.load_state_dict(eager.state_dict())
+    pairs = []
+    for seed in (0, 1):
+        batch = {k: v.cuda() if torch.is_tensor(v) else v for k, v in make_batch(seed=seed).items()}
+        noise = torch.randn(2, 10, 7, device="cuda")
+        pairs.append(
+            (eager.predict_action_chunk(batch, noise=noise), fast.predict_action_chunk(batch, noise=noise))
+        )
+    return pairs
+
+
+on_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU: no CUDA device visible")
+
+
+@on_cuda
+@pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compiled"])
+def test_bf16_inference_on_cuda_matches_fp32_eager_within_bf16_tolerance(tiny_smolvlm, compiled):
+    """bf16 weights (cuBLAS bf16 GEMMs, bf16 SDPA), eager or compiled: bf16 keeps 8 bits of mantissa, so
+    each op rounds at about 0.4 % and the 10 Euler steps add up; the bound is the CPU test's (atol 0.1,
+    rtol 0.05)."""
+    for a, b in cuda_eager_and_fast_actions(tiny_smolvlm, inference_bf16=True, compile_model=compiled):
+        assert b.dtype == torch.float32 and b.is_cuda
+        assert not torch.equal(a, b)  # it really ran in bf16
+        assert torch.allclose(a, b, atol=0.1, rtol=0.05), (a - b).abs().max()
+
+
+@on_cuda
+def test_compiled_model_on_cuda_matches_fp32_eager(tiny_smolvlm):
+    """Inductor's Triton kernels fuse and reorder fp32 reductions (norms, softmax), so the last bits differ
+    from eager's; TF32 stays off (torch's default), so the matmuls are full fp32 on both sides."""
+    assert not torch.backends.cuda.matmul.allow_tf32
+    for a, b in cuda_eager_and_fast_actions(tiny_smolvlm, compile_model=True):
+        assert b.is_cuda
+        assert torch.allclose(a, b, atol=1e-4, rtol=1e-4), (a - b).abs().max()
+
+
 def test_graph_replay_is_refused_on_a_cpu_and_with_compile(tiny_smolvlm):
     """Runs on a CPU, so its name avoids "cuda_graph", which the mutation run deselects (pyproject.toml)."""
     policy = SimVLAPolicy(make_config(tiny_smolvlm, cuda_graph=True)).eval()

@@ -175,6 +175,24 @@ def test_a_libero_checkpoint_fine_tunes_onto_another_robot(trained_checkpoint, r
     assert np.isfinite(metrics["aggregated"]["mse"]["action"])
 
 
+def test_rename_map_keeps_the_checkpoints_camera_names(trained_checkpoint, robots, tmp_path):
+    """--rename_map maps the new robot's cameras onto the checkpoint's names (the preprocessor renames the
+    dataset's frames): the features follow the renamed dataset, and only the dims change."""
+    rename = {
+        "observation.images.front": "observation.images.image",
+        "observation.images.wrist": "observation.images.image2",
+    }
+    tuned, log = fine_tune(
+        trained_checkpoint, robots["so101"], tmp_path / "ft", f"--rename_map={json.dumps(rename)}"
+    )
+    line = next(x for x in log.splitlines() if "fine-tuning onto a new embodiment" in x)
+    assert "(state 8 → 6, action 7 → 6):" in line  # the cameras are the checkpoint's
+    assert SimVLAConfig.from_pretrained(tuned).cameras == [
+        "observation.images.image",
+        "observation.images.image2",
+    ]
+
+
 def readme_commands(section: str) -> list[list[str]]:
     """The shell commands of the first ```bash block after the README heading `section`."""
     text = README.read_text().split(f"## {section}\n", 1)[1]

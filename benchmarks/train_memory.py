@@ -1,0 +1,124 @@
+"""Training memory of the paper-default model: 2 steps at batch 8 in bf16, without and with gradient
+checkpointing, the peak of each in its own process (`torch.cuda.max_memory_allocated` on CUDA, peak RSS on
+a CPU). scripts/gpu_check.sh runs it; lerobot-train does not report the peak.
+
+    python benchmarks/train_memory.py [--device cuda] [--steps 2] [--json out.json] [--tiny]
+
+The step is training.py's `train_worker`: the policy from common.build_policy, the optimizer its config's
+preset builds from `get_optim_params()` (what lerobot-train builds), bf16 autocast (lerobot-train's
+`--policy.dtype=bfloat16`), forward, backward, grad clip, optimizer step. No warm-up step: the peak covers
+every step from the first, the AdamW moments from the first `optimizer.step()` on.
+
+This file also holds the GPU check's toy size (`--tiny` here, in bench.py and in cuda_syncs.py): tiny VLM
+configs at the real image sizes and tokens per view (`toy_vlms`) and tiny heads (`toy_heads`), so that
+every row runs the real code in seconds on a CPU. It checks wiring, not speed or memory.
+"""
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import common
+import report
+import training
+
+
+def toy_vlms(assets: dict[str, Path]) -> None:
+    """Overwrite the real-size VLM configs that `common.build_assets` wrote with tiny ones of the same
+    classes: SimVLA's Idefics3 at 384 px (36 tokens per view, as SmolVLM-500M), SmolVLA's SmolVLM2 at 512 px
+    (64 tokens per view, as SmolVLM2-500M)."""
+    from transformers import SmolVLMConfig
+
+    from lerobot_policy_simvla.tools import offline_vlm as ov
+
+    tok = ov.smolvlm2_tokenizer()
+    vocab, image_token = ov._round_vocab(len(tok)), tok.convert_tokens_to_ids("<image>")
+    for key, config_class, size in (("simvla_vlm", None, 384), ("smolvla_vlm", SmolVLMConfig, 512)):
+        kw = {"config_class": config_class} if config_class else {}
+        cfg = ov.tiny_smolvlm_config(vocab, image_token, image_size=size, **kw)
+        cfg.vision_config.patch_size, cfg.scale_factor = 16, 4  # the real models' grid: 384 px → 6 × 6
+        cfg.save_pretrained(assets[key])
+
+
+def toy_heads() -> None:
+    """Shrink the head of every SimVLA row (common.SIMVLA_VARIANTS) in this process; large stays larger."""
+    for overrides in common.SIMVLA_VARIANTS.values():
+        large = overrides["head_size"] == "large"
+        overrides.update(head_hidden_size=64 if large else 32, head_depth=3 if large else 2, head_num_heads=4)
+
+
+def run(jobs, device: str, assets, steps: int, tiny: bool, mem_cap_gb: float, workdir: Path, log) -> dict:
+    """Each (label, precision, options) job in its own process (this file's `--worker`), as training.py's
+    run_training does, plus the toy heads when `tiny`."""
+    results = {}
+    for label, precision, options in jobs:
+        out = workdir / f"train_memory_{len(results)}.json"
+        spec = dict(
+            label=label,
+            precision=precision,
+            options=list(options),
+            device=device,
+            steps=steps,
+            warmup=False,
+            mem_cap_gb=mem_cap_gb,
+            out=str(out),
+            assets={k: str(v) for k, v in assets.items()},
+            tiny=tiny,
+        )
+        cmd = [sys.executable, __file__, "--worker", json.dumps(spec)]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if out.is_file():
+            res = json.loads(out.read_text())
+        else:
+            tail = (proc.stderr or proc.stdout)[-600:].strip()
+            oom = proc.returncode in (-9, 137) or "out of memory" in tail.lower()
+            res = {"status": "OOM" if oom else "failed", "detail": f"exit {proc.returncode}: {tail}"}
+        results[(label, precision, tuple(options))] = res
+        peak = f", peak {res['peak_gb']:.2f} GB ({res['peak_kind']})" if res["status"] == "ok" else ""
+        log(f"train {label} {precision} {' + '.join(options) or 'plain'}: {res['status']}{peak}")
+    return results
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    parser.add_argument("--steps", type=int, default=2)
+    parser.add_argument("--label", default=common.PAPER_DEFAULT, help="the SimVLA row trained")
+    parser.add_argument("--tiny", action="store_true", help="toy size (toy_vlms, toy_heads): a wiring check")
+    parser.add_argument("--mem-cap-gb", type=float, default=19.0, help="CPU: the RSS that counts as OOM")
+    parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)  # one job's spec (run())
+    args = parser.parse_args(argv)
+    if args.worker:
+        spec = json.loads(args.worker)
+        if spec["tiny"]:
+            toy_heads()
+        training.train_worker(spec)
+        return 0
+    jobs = [(args.label, "bf16", ()), (args.label, "bf16", ("checkpointing",))]
+    t0 = time.perf_counter()
+
+    def log(msg):
+        print(f"[{time.perf_counter() - t0:6.0f}s] {msg}", file=sys.stderr, flush=True)
+
+    info = common.machine_info(args.device)
+    with tempfile.TemporaryDirectory(prefix="simvla_train_memory_") as tmp:
+        assets = common.build_assets(Path(tmp))
+        if args.tiny:
+            toy_vlms(assets)
+        train = run(jobs, args.device, assets, args.steps, args.tiny, args.mem_cap_gb, Path(tmp), log)
+    print(report.memory_report(train, info, args.device, args.steps, False))
+    if args.tiny:
+        print("(toy size: tiny VLM and head, a wiring check; the figures mean nothing)")
+    if args.json:
+        rows = {" ".join([k[0], k[1], *k[2]]): v for k, v in train.items()}
+        args.json.write_text(json.dumps({"machine": info, "tiny": args.tiny, "train": rows}, indent=1))
+    return 0 if all(r["status"] == "ok" for r in train.values()) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

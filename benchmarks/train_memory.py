@@ -16,7 +16,6 @@ every row runs the real code in seconds on a CPU. It checks wiring, not speed or
 
 import argparse
 import json
-import subprocess
 import sys
 import tempfile
 import time
@@ -51,38 +50,6 @@ def toy_heads() -> None:
         overrides.update(head_hidden_size=64 if large else 32, head_depth=3 if large else 2, head_num_heads=4)
 
 
-def run(jobs, device: str, assets, steps: int, tiny: bool, mem_cap_gb: float, workdir: Path, log) -> dict:
-    """Each (label, precision, options) job in its own process (this file's `--worker`), as training.py's
-    run_training does, plus the toy heads when `tiny`."""
-    results = {}
-    for label, precision, options in jobs:
-        out = workdir / f"train_memory_{len(results)}.json"
-        spec = dict(
-            label=label,
-            precision=precision,
-            options=list(options),
-            device=device,
-            steps=steps,
-            warmup=False,
-            mem_cap_gb=mem_cap_gb,
-            out=str(out),
-            assets={k: str(v) for k, v in assets.items()},
-            tiny=tiny,
-        )
-        cmd = [sys.executable, __file__, "--worker", json.dumps(spec)]
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        if out.is_file():
-            res = json.loads(out.read_text())
-        else:
-            tail = (proc.stderr or proc.stdout)[-600:].strip()
-            oom = proc.returncode in (-9, 137) or "out of memory" in tail.lower()
-            res = {"status": "OOM" if oom else "failed", "detail": f"exit {proc.returncode}: {tail}"}
-        results[(label, precision, tuple(options))] = res
-        peak = f", peak {res['peak_gb']:.2f} GB ({res['peak_kind']})" if res["status"] == "ok" else ""
-        log(f"train {label} {precision} {' + '.join(options) or 'plain'}: {res['status']}{peak}")
-    return results
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
@@ -91,14 +58,7 @@ def main(argv=None):
     parser.add_argument("--tiny", action="store_true", help="toy size (toy_vlms, toy_heads): a wiring check")
     parser.add_argument("--mem-cap-gb", type=float, default=19.0, help="CPU: the RSS that counts as OOM")
     parser.add_argument("--json", type=Path, default=None)
-    parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)  # one job's spec (run())
     args = parser.parse_args(argv)
-    if args.worker:
-        spec = json.loads(args.worker)
-        if spec["tiny"]:
-            toy_heads()
-        training.train_worker(spec)
-        return 0
     jobs = [(args.label, "bf16", ()), (args.label, "bf16", ("checkpointing",))]
     t0 = time.perf_counter()
 
@@ -110,7 +70,9 @@ def main(argv=None):
         assets = common.build_assets(Path(tmp))
         if args.tiny:
             toy_vlms(assets)
-        train = run(jobs, args.device, assets, args.steps, args.tiny, args.mem_cap_gb, Path(tmp), log)
+        train = training.run_training(
+            jobs, args.device, assets, args.steps, False, args.mem_cap_gb, Path(tmp), log, tiny=args.tiny
+        )
     print(report.memory_report(train, info, args.device, args.steps, False))
     if args.tiny:
         print("(toy size: tiny VLM and head, a wiring check; the figures mean nothing)")

@@ -77,8 +77,9 @@ def train_worker(spec: dict) -> None:
     out_path.write_text(json.dumps(res))
 
 
-def run_training(jobs, device, assets, steps, warmup, mem_cap_gb, workdir: Path, log) -> dict:
-    """jobs: (label, precision, options) tuples, also the keys of the result."""
+def run_training(jobs, device, assets, steps, warmup, mem_cap_gb, workdir: Path, log, tiny=False) -> dict:
+    """jobs: (label, precision, options) tuples, also the keys of the result. Each job in its own process;
+    `tiny`: with the GPU check's toy heads (train_memory.toy_heads)."""
     results = {}
     for label, precision, options in jobs:
         out = workdir / f"train_{len(results)}.json"
@@ -92,6 +93,7 @@ def run_training(jobs, device, assets, steps, warmup, mem_cap_gb, workdir: Path,
             mem_cap_gb=mem_cap_gb,
             out=str(out),
             assets={k: str(v) for k, v in assets.items()},
+            tiny=tiny,
         )
         t = time.perf_counter()
         proc = subprocess.run([sys.executable, __file__, json.dumps(spec)], capture_output=True, text=True)
@@ -115,4 +117,9 @@ def run_training(jobs, device, assets, steps, warmup, mem_cap_gb, workdir: Path,
 
 
 if __name__ == "__main__":
-    train_worker(json.loads(sys.argv[1]))
+    worker_spec = json.loads(sys.argv[1])
+    if worker_spec.get("tiny"):
+        from train_memory import toy_heads  # here only: train_memory imports this module
+
+        toy_heads()
+    train_worker(worker_spec)

@@ -2,6 +2,7 @@
 
 import os
 import platform
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -148,6 +149,23 @@ def run_cli(
             f"{name} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
         )
     return proc
+
+
+def run_ranks(cmd: list[str], timeout: int, **env: str) -> str:
+    """A multi-process launcher (torchrun, accelerate launch) in its own process group, so that on a timeout
+    the launcher *and* its ranks are killed, no orphans left; returns its output, which a failure shows."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", **env}
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True
+    )
+    try:
+        log, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        log, _ = proc.communicate()
+        raise AssertionError(f"{Path(cmd[0]).name} did not finish in {timeout} s:\n{log[-6000:]}") from None
+    assert proc.returncode == 0, f"{Path(cmd[0]).name} failed ({proc.returncode}):\n{log[-6000:]}"
+    return log
 
 
 def render_card(policy, dataset_repo_id: str = "local/tiny", dataset_meta=None, steps: int = 2):

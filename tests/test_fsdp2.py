@@ -9,14 +9,11 @@ than the resumed one, so neither comparison passes by itself.
 """
 
 import json
-import os
-import signal
-import subprocess
 from pathlib import Path
 
 import fsdp2_probe
 import pytest
-from conftest import BIN
+from conftest import BIN, run_ranks
 
 from lerobot_policy_simvla.modeling_simvla import fsdp_wrap_units
 
@@ -30,18 +27,7 @@ def torchrun(vlm: Path, out: Path, *flags: str) -> list[dict]:
     """Both ranks' records."""
     cmd = [str(BIN / "torchrun"), "--standalone", "--nproc_per_node=2", str(PROBE)]
     cmd += [f"--vlm={vlm}", f"--out={out}", f"--steps={STEPS}", *flags]
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
-    # Own process group: on a timeout torchrun *and* its ranks are killed, no orphans left.
-    proc = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True
-    )
-    try:
-        log, _ = proc.communicate(timeout=TIMEOUT_S)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        log, _ = proc.communicate()
-        raise AssertionError(f"torchrun did not finish in {TIMEOUT_S} s:\n{log[-6000:]}") from None
-    assert proc.returncode == 0, f"torchrun failed ({proc.returncode}):\n{log[-6000:]}"
+    run_ranks(cmd, TIMEOUT_S)
     return [json.loads((out / f"rank{r}.json").read_text()) for r in (0, 1)]
 
 

@@ -10,14 +10,11 @@ between steps); their negative control is the same run without the window.
 """
 
 import json
-import os
-import signal
-import subprocess
 from pathlib import Path
 
 import pytest
 import torch
-from conftest import BIN, tiny_policy_flags
+from conftest import BIN, run_ranks, tiny_policy_flags
 from safetensors.torch import load_file
 
 PROBE = Path(__file__).with_name("ddp_train_probe.py")
@@ -55,19 +52,7 @@ def launch(launcher: str, dataset: Path, vlm: Path, out: Path, *probe_flags: str
         "--save_checkpoint=false",
         *probe_flags,  # the probe's own flags and any further lerobot-train flags
     ]
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
-    # Own process group: on a timeout the launcher *and* its worker ranks are killed, no orphans left.
-    proc = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True
-    )
-    try:
-        log, _ = proc.communicate(timeout=TIMEOUT_S)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        log, _ = proc.communicate()
-        raise AssertionError(f"{launcher} did not finish in {TIMEOUT_S} s:\n{log[-6000:]}") from None
-    assert proc.returncode == 0, f"{launcher} failed ({proc.returncode}):\n{log[-6000:]}"
-    return log
+    return run_ranks(cmd, TIMEOUT_S)
 
 
 def load_ranks(out: Path):

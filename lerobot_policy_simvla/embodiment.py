@@ -54,7 +54,7 @@ def follow_the_dataset(config: SimVLAConfig, saved: SimVLAConfig, dataset_meta) 
             ("state", saved.state_dim, config.state_dim),
             ("action", saved.action_dim, config.action_dim),
             ("chunk_size", saved.chunk_size, config.chunk_size),
-            ("cameras", saved.cameras, config.cameras),
+            ("cameras", len(saved.cameras), len(config.cameras)),  # names alone change no weight
         )
         if old != new
     ]

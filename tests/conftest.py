@@ -224,17 +224,13 @@ def make_batch(batch_size: int = 2, chunk: int = 10, seed: int = 0, size: int = 
     }
 
 
+# the flags of a test's lerobot-train run: 2 steps at batch 2, no dataloader workers, no wandb
+TWO_STEPS = ("--steps=2", "--batch_size=2", "--num_workers=0", "--wandb.enable=false")
+
+
 def train_two_steps(out: Path, *flags: str) -> Path:
     """The real lerobot-train, 2 steps at batch 2 into `out`; returns the checkpoint's pretrained_model/."""
-    run_cli(
-        "lerobot-train",
-        *flags,
-        "--steps=2",
-        "--batch_size=2",
-        "--num_workers=0",
-        "--wandb.enable=false",
-        f"--output_dir={out}",
-    )
+    run_cli("lerobot-train", *flags, *TWO_STEPS, f"--output_dir={out}")
     return out / "checkpoints" / "last" / "pretrained_model"
 
 

@@ -192,7 +192,8 @@ def test_fused_adamw_follows_the_same_trajectory(tiny_smolvlm):
         assert torch.allclose(a, b, atol=1e-6, rtol=1e-5), name
 
 
-needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a CUDA GPU")
+NO_CUDA = "needs a CUDA GPU: no CUDA device visible"
+needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason=NO_CUDA)
 
 
 @needs_cuda
@@ -249,10 +250,7 @@ def cuda_eager_and_fast_actions(vlm, **flags):
     return pairs
 
 
-on_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU: no CUDA device visible")
-
-
-@on_cuda
+@needs_cuda
 @pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compiled"])
 def test_bf16_inference_on_cuda_matches_fp32_eager_within_bf16_tolerance(tiny_smolvlm, compiled):
     """bf16 weights (cuBLAS bf16 GEMMs, bf16 SDPA), eager or compiled: bf16 keeps 8 bits of mantissa, so
@@ -264,7 +262,7 @@ def test_bf16_inference_on_cuda_matches_fp32_eager_within_bf16_tolerance(tiny_sm
         assert torch.allclose(a, b, atol=0.1, rtol=0.05), (a - b).abs().max()
 
 
-@on_cuda
+@needs_cuda
 def test_compiled_model_on_cuda_matches_fp32_eager(tiny_smolvlm):
     """Inductor's Triton kernels fuse and reorder fp32 reductions (norms, softmax), so the last bits differ
     from eager's; TF32 stays off (torch's default), so the matmuls are full fp32 on both sides."""

@@ -11,7 +11,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
-from conftest import assert_pinned, run_cli
+from conftest import TWO_STEPS, assert_pinned, run_cli
 from safetensors.torch import load_file
 
 from lerobot_policy_simvla import SimVLAConfig, SimVLAPolicy
@@ -84,10 +84,7 @@ def fine_tune(checkpoint: Path, root: Path, out: Path, *flags: str) -> tuple[Pat
         f"--dataset.root={root}",
         "--policy.push_to_hub=false",
         "--policy.device=cpu",
-        "--steps=2",
-        "--batch_size=2",
-        "--num_workers=0",
-        "--wandb.enable=false",
+        *TWO_STEPS,
         f"--output_dir={out}",
         *flags,
     )
@@ -286,4 +283,5 @@ def test_adaln_adapts_its_state_projection_and_keeps_its_time_mlp(tiny_smolvlm):
     assert torch.equal(weights["model.head.state_proj.weight"], new["model.head.state_proj.weight"])
     for name in old.keys() - {"model.head.state_proj.weight"}:
         assert weights[name] is old[name] or name == "training_forward_passes"
+    assert int(weights["training_forward_passes"]) == 0
     SimVLAPolicy(new_config).load_state_dict(weights, strict=True)

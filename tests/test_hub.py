@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import make_batch, render_card, run_cli
+from conftest import TWO_STEPS, make_batch, render_card, run_cli
 
 from lerobot_policy_simvla import SimVLAPolicy
 
@@ -79,10 +79,7 @@ def test_lerobot_eval_and_finetune_from_a_hub_id(hub_cache, tiny_dataset, tmp_pa
         f"--dataset.root={tiny_dataset}",
         "--policy.push_to_hub=false",
         "--policy.device=cpu",
-        "--steps=2",
-        "--batch_size=2",
-        "--num_workers=0",
-        "--wandb.enable=false",
+        *TWO_STEPS,
         f"--output_dir={tmp_path / 'ft'}",
         env=env,
     )

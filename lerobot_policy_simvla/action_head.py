@@ -17,6 +17,8 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
+from .compat import nested_compile_region
+
 
 def time_embedding(t: torch.Tensor, dim: int, max_period: float = 100.0) -> torch.Tensor:
     """Sinusoid of the raw flow time t (B,) in [0, 1] → (B, dim): [cos(t·f_k), sin(t·f_k)],
@@ -89,14 +91,14 @@ class Block(nn.Module):
                 Attention(dim, num_heads, dropout, cross=True),
             )
 
-    def forward(self, x, key_mask=None, prefix_kv=None, context=None, context_mask=None, prefix=False):
+    def forward(self, x, key_mask=None, prefix_kv=None, context=None, token_mask=None, prefix=False):
         """`prefix=True`: the prefix cache's context stream (`prefix_forward`), through the block's own call
         so that wrappers of the block (FSDP2's unsharding of its weights) apply to it too."""
         if prefix:
             return self.prefix_forward(x, key_mask)
         x = x + self.attn(self.norm1(x), key_mask=key_mask, prefix_kv=prefix_kv)
         if context is not None:
-            x = x + self.cross_attn(self.norm_cross(x), key_mask=context_mask, context=context)
+            x = x + self.cross_attn(self.norm_cross(x), key_mask=token_mask, context=context)
         return x + self.mlp(self.norm2(x))
 
     def prefix_forward(self, x, key_mask=None):
@@ -201,19 +203,19 @@ class ActionHead(nn.Module):
                 nn.init.zeros_(m.weight)
                 nn.init.zeros_(m.bias)
 
-    def observe(self, z, z_mask, state) -> ObservationContext:
-        """Project Z_t (B, L, context_dim) once per chunk; z_mask (B, L) True for real tokens, or None."""
+    def observe(self, z, token_mask, state) -> ObservationContext:
+        """Project Z_t (B, L, context_dim) once per chunk; token_mask (B, L) True for real tokens, or None."""
         tokens = self.context_proj(z)  # (B, L, hidden)
         if self.conditioning == "adaln":
             w = (
                 torch.ones(z.shape[:2], device=z.device, dtype=tokens.dtype)
-                if z_mask is None
-                else z_mask.to(tokens.dtype)
+                if token_mask is None
+                else token_mask.to(tokens.dtype)
             )
             pooled = (tokens * w[..., None]).sum(1) / w.sum(1, keepdim=True).clamp_min(1.0)  # (B, hidden)
             return ObservationContext(None, None, state, cond=pooled + self.state_proj(state))
         if self.conditioning == "cross_attention":
-            return ObservationContext(tokens, z_mask, state)
+            return ObservationContext(tokens, token_mask, state)
         n = self.chunk_size + tokens.shape[1]
         if n > self.max_len:
             raise ValueError(
@@ -221,16 +223,18 @@ class ActionHead(nn.Module):
                 f"tokens) exceeds max_len {self.max_len}: use fewer/smaller views or raise head_max_len"
             )
         tokens = tokens + self.pos_emb[:, self.chunk_size : n]  # context positions follow the H actions
-        ctx = ObservationContext(tokens, z_mask, state)
+        ctx = ObservationContext(tokens, token_mask, state)
         if not self.context_attends_actions:  # the prefix cache: the context stream once, keep its (k, v)
             ctx.prefix_kv, h = [], tokens
             for blk in self.blocks:
-                h, kv = self._call_block(blk, h, key_mask=z_mask, prefix=True)
+                h, kv = self._call_block(blk, h, key_mask=token_mask, prefix=True)
                 ctx.prefix_kv.append(kv)
         return ctx
 
+    @nested_compile_region
     def velocity(self, ctx: ObservationContext, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        """Predicted velocity (B, H, d_a) for noised chunk x_t (B, H, d_a) at flow time t (B,)."""
+        """Predicted velocity (B, H, d_a) for noised chunk x_t (B, H, d_a) at flow time t (B,). In a compiled
+        sample_actions, one region compiled once and reused by every Euler step, not unrolled 10 times."""
         b, h, _ = x_t.shape
         temb = time_embedding(t, self.time_dim).to(x_t.dtype)  # (B, time_dim)
         if self.conditioning == "adaln":
@@ -247,7 +251,7 @@ class ActionHead(nn.Module):
         x = self.action_encoder(per_token) + self.pos_emb[:, :h]  # (B, H, hidden)
         if self.conditioning == "cross_attention":
             for blk in self.blocks:
-                x = self._call_block(blk, x, context=ctx.tokens, context_mask=ctx.token_mask)
+                x = self._call_block(blk, x, context=ctx.tokens, token_mask=ctx.token_mask)
             return self.action_decoder(self.norm(x))
         # concat: the action queries see [actions | context]; the actions are never masked
         mask = ctx.token_mask

@@ -17,6 +17,7 @@ from huggingface_hub.errors import HFValidationError
 from safetensors import SafetensorError
 from safetensors.torch import load_file
 
+from .checks import check_weight_names
 from .configuration_simvla import VLM_SUBDIR, SimVLAConfig
 
 logger = logging.getLogger(__name__)
@@ -80,20 +81,6 @@ def load_weights(policy: torch.nn.Module, file: Path, strict: bool = True, adapt
     except RuntimeError as e:  # size mismatches
         raise ValueError(f"weights in {file} do not fit this model's shapes: {e}") from e
     check_weight_names(missing, unexpected, str(file), strict)
-
-
-def check_weight_names(missing, unexpected, source: str, strict: bool = True) -> None:
-    """Missing or unexpected state-dict entries: an error (strict) or a warning."""
-    if missing or unexpected:
-        msg = (
-            f"{source}: {len(missing)} missing weights {sorted(missing)[:10]}, {len(unexpected)} unexpected "
-            f"weights {sorted(unexpected)[:10]}"
-        )
-        if strict:
-            raise ValueError(
-                msg + " — the checkpoint does not match this config (pass strict=False to load anyway)"
-            )
-        logger.warning(msg)
 
 
 def vlm_dir_of(path: Path) -> Path:

@@ -4,6 +4,11 @@ torch releases pyproject admits.
 Each difference is detected by capability (a signature, an attribute), never by the version string, and
 each comment names the LeRobot (or torch) that needs the branch. tests/test_lerobot_versions.py pins what is
 read here.
+
+Importing the plugin replaces nothing of LeRobot's (nor touches its logging): the one LeRobot name the plugin
+replaces, and only on LeRobot main, is replaced by `install_lerobot_patches`, which a SimVLA policy calls when
+it is built. (LeRobot's torchcodec load-error block is left as LeRobot logs it: docs/lerobot_versions.md
+gives the one-line fix.)
 """
 
 import functools
@@ -21,9 +26,9 @@ nested_compile_region = getattr(torch.compiler, "nested_compile_region", lambda 
 # main: `_save_pretrained(save_directory)`: the base gathers a sharded model itself and writes on rank 0.
 SAVE_TAKES_STATE_DICT = "state_dict" in inspect.signature(PreTrainedPolicy._save_pretrained).parameters
 
-# 0.6.1: the model card is the policy's method `generate_model_card`, which SimVLAPolicy overrides.
-# main: a free function `lerobot.common.train_utils.generate_model_card(model_cfg, cfg, dataset_meta)`,
-# built from the config alone; `add_to_model_card` wraps it so SimVLA checkpoints keep their section.
+# 0.6.1: the model card is the policy's method `generate_model_card`, which SimVLAPolicy overrides (a hook).
+# main: a free function `lerobot.common.train_utils.generate_model_card(model_cfg, cfg, dataset_meta)`, built
+# from the config alone, with no hook for a policy's own text: `install_lerobot_patches` wraps it.
 CARD_IS_A_POLICY_METHOD = hasattr(PreTrainedPolicy, "generate_model_card")
 
 
@@ -40,21 +45,35 @@ def save_base_policy(policy: PreTrainedPolicy, save_directory, state_dict) -> No
         PreTrainedPolicy._save_pretrained(policy, save_directory)
 
 
-def add_to_model_card(decorate) -> None:
-    """main only: have LeRobot's free card function call `decorate(card, model_cfg, dataset_repo_id)` on
-    SimVLA configs (it renders the card of publish_trained_model and lerobot-convert-dcp). On 0.6.1 the
-    policy's own `generate_model_card` does it, and this is a no-op."""
+def install_lerobot_patches() -> None:
+    """The one place the plugin replaces a LeRobot name. Called by `SimVLAPolicy.__init__` (never at import);
+    idempotent, so every policy built calls it.
+
+    Replaces, on LeRobot main only (on 0.6.1 it does nothing: the card is the policy's method there):
+      `lerobot.common.train_utils.generate_model_card`: a wrapper that renders LeRobot's card, then, for a
+      config of type "simvla", appends SimVLA's section and names the VLM as `base_model`
+      (`checkpoint.add_simvla_card_section`); other configs get LeRobot's card unchanged. Main's callers
+      look the name up when they run (`publish_trained_model`, the card lerobot-train pushes; the
+      normalization-migration script imports it inside its function), after the policy was built.
+      `lerobot-convert-dcp --push_to_hub` builds no policy: it imports no plugin (a simvla config.json then
+      does not parse and LeRobot publishes without a card), and with the plugin loaded by
+      `--<field>.discover_packages_path` its card is LeRobot's alone.
+    """
     if CARD_IS_A_POLICY_METHOD:
         return
     from lerobot.common import train_utils
 
     lerobot_card = train_utils.generate_model_card
+    if getattr(lerobot_card, "_adds_simvla_section", False):
+        return
+    from .checkpoint import add_simvla_card_section  # here: compat is the layer the other modules import
 
     @functools.wraps(lerobot_card)
     def generate_model_card(model_cfg, cfg=None, dataset_meta=None):
         card = lerobot_card(model_cfg, cfg=cfg, dataset_meta=dataset_meta)
         if getattr(model_cfg, "type", None) == "simvla":
-            decorate(card, model_cfg, cfg.dataset.repo_id if cfg is not None else None)
+            add_simvla_card_section(card, model_cfg, cfg.dataset.repo_id if cfg is not None else None)
         return card
 
+    generate_model_card._adds_simvla_section = True
     train_utils.generate_model_card = generate_model_card

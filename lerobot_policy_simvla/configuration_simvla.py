@@ -7,7 +7,6 @@ code; the value that reproduces theirs is given.
 """
 
 import logging
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -16,7 +15,8 @@ from lerobot.optim import AdamWConfig, OptimizerConfig
 from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig, CosineDecayWithWarmupSchedulerConfig
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
-CONDITIONING_MODES = ("concat", "cross_attention", "adaln")  # T6 "Condition injection"
+from .checks import check_config, check_features, check_one_of
+
 HEAD_PRESETS = {"small": (768, 12, 12), "large": (1024, 24, 16)}  # (hidden, depth, heads), T6
 HEAD_FIELDS = ("head_hidden_size", "head_depth", "head_num_heads")  # what a preset fills in
 EMPTY_CAMERA_PREFIX = "observation.images.empty_camera_"  # SmolVLA's and pi0's placeholder names
@@ -134,12 +134,12 @@ class SimVLAConfig(PreTrainedConfig):
 
     # (VLM config, tokenizer) of the policy built from this config, set by SimVLAPolicy; not a field. Saved as
     # vlm/ beside config.json by every save of the config (LeRobot main's DCP-only and PEFT checkpoints too).
-    vlm_files = None
+    vlm_config_and_tokenizer = None
 
     def _save_pretrained(self, save_directory) -> None:
         super()._save_pretrained(save_directory)
-        if self.vlm_files is not None:
-            vlm_config, tokenizer = self.vlm_files
+        if self.vlm_config_and_tokenizer is not None:
+            vlm_config, tokenizer = self.vlm_config_and_tokenizer
             vlm_dir = Path(save_directory) / VLM_SUBDIR
             vlm_config.save_pretrained(vlm_dir)
             tokenizer.save_pretrained(vlm_dir, legacy_format=False)
@@ -148,88 +148,26 @@ class SimVLAConfig(PreTrainedConfig):
         super().__post_init__()
         try:
             self._fill_head_from_preset()
-            self._validate()
+            check_config(self)
         except ValueError as e:
             # lerobot-train's parser replaces this message with "Couldn't instantiate class SimVLAConfig"
             logger.error("invalid SimVLA config: %s", e)
             raise
 
     def _fill_head_from_preset(self) -> None:
-        if self.head_size not in HEAD_PRESETS:
-            raise ValueError(f"head_size={self.head_size!r} is invalid: expected one of {list(HEAD_PRESETS)}")
+        check_one_of("head_size", self.head_size, list(HEAD_PRESETS))
         for name, value in zip(HEAD_FIELDS, HEAD_PRESETS[self.head_size], strict=True):
             if getattr(self, name) is None:
                 setattr(self, name, value)
-
-    def _validate(self) -> None:
-        """Every field at construction: the message names the field, the bad value and what is accepted."""
-        for name, (accepts, expected) in FIELD_RULES.items():
-            value = getattr(self, name)
-            try:
-                ok = bool(accepts(value))
-            except (TypeError, ValueError):
-                ok = False
-            if not ok:
-                raise ValueError(f"{name}={value!r} is invalid: expected {expected}")
-        if self.n_obs_steps != 1:
-            raise ValueError(
-                f"n_obs_steps={self.n_obs_steps} is invalid: SimVLA conditions on one observation "
-                "o_t (§3.1), so it must be 1"
-            )
-        if self.n_action_steps > self.chunk_size:
-            raise ValueError(
-                f"n_action_steps={self.n_action_steps} is invalid: at most chunk_size={self.chunk_size}"
-            )
-        if self.head_hidden_size % self.head_num_heads:
-            raise ValueError(
-                f"head_hidden_size={self.head_hidden_size} is invalid: not divisible by head_num_heads="
-                f"{self.head_num_heads}; set --policy.head_hidden_size / --policy.head_num_heads so it is"
-            )
-        if self.head_max_len <= self.chunk_size:
-            raise ValueError(
-                f"head_max_len={self.head_max_len} is invalid: the head's sequence holds chunk_size="
-                f"{self.chunk_size} action tokens plus the VLM tokens, so it must exceed chunk_size"
-            )
-        if not self.context_attends_actions and self.conditioning != "concat":
-            raise ValueError(
-                "context_attends_actions=False is invalid here: it only applies to conditioning='concat'"
-            )
-        missing = sorted({"VISUAL", "STATE", "ACTION"} - set(self.normalization_mapping))
-        if missing:
-            raise ValueError(
-                f"normalization_mapping={self.normalization_mapping} is invalid: it lacks {missing} "
-                "(give every feature type a mode; IDENTITY turns normalization off on purpose)"
-            )
-        if self.cuda_graph and self.compile_model:
-            raise ValueError(
-                "cuda_graph and compile_model are alternatives: pick one (torch.compile with "
-                "mode='reduce-overhead' would capture CUDA graphs itself)"
-            )
-        self.check_rtc()
 
     @property
     def rtc_enabled(self) -> bool:
         return self.rtc_config is not None and self.rtc_config.enabled
 
-    def check_rtc(self) -> None:
-        """Also called when lerobot-rollout sets rtc_config on a loaded policy."""
-        rtc = self.rtc_config
-        if self.rtc_enabled and rtc.execution_horizon > self.chunk_size:
-            raise ValueError(
-                f"RTC execution_horizon={rtc.execution_horizon} exceeds chunk_size={self.chunk_size}: the "
-                "previous chunk's leftover is cut to the horizon and must fit in one chunk; set "
-                f"--inference.rtc.execution_horizon={self.chunk_size} or less"
-            )
-        if self.cuda_graph and self.rtc_enabled:
-            raise ValueError(
-                "cuda_graph=True cannot run with Real-Time Chunking (the graphed Euler step has no RTC "
-                "guidance, and it is unverified without a GPU): leave --policy.cuda_graph off, or use "
-                "--inference.type=sync"
-            )
-
     # --- features ------------------------------------------------------------------------------------
     # Camera sets: LeRobot's `image_features` (every camera input feature), `cameras` (those the policy
-    # reads, in VLM order), `empty_camera_keys` (always-blank placeholders), `views` (the VLM's view slots).
+    # reads, in VLM order), `empty_camera_keys` (the blank placeholders), `view_keys` (the VLM's view slots:
+    # the cameras, then the placeholders; a batch's images, one per slot, are its views).
     @property
     def empty_camera_keys(self) -> list[str]:
         return [f"{EMPTY_CAMERA_PREFIX}{i}" for i in range(self.empty_cameras)]
@@ -242,47 +180,18 @@ class SimVLAConfig(PreTrainedConfig):
         return [k for k in self.image_features if k not in self.empty_camera_keys]
 
     @property
-    def views(self) -> list[str]:
+    def view_keys(self) -> list[str]:
         """Every view slot of the VLM: the cameras, then the empty-camera placeholders."""
         return self.cameras + self.empty_camera_keys
 
     def validate_features(self) -> None:
-        """Called by the policy: fail early, naming what is missing and how to fix it."""
+        """Called by the policy: the placeholders of empty_cameras become input features (as SmolVLA's, never
+        in a batch), then the features are checked (checks.check_features)."""
         visual = [k for k in self.image_features if k not in self.empty_camera_keys]
-        if not visual:
-            raise ValueError(
-                "SimVLA needs at least one camera (a VISUAL input feature); the dataset/env has none"
-            )
-        for key in self.empty_camera_keys:  # as SmolVLA: placeholders are input features, never in a batch
-            self.input_features[key] = PolicyFeature(
-                type=FeatureType.VISUAL, shape=self.input_features[visual[0]].shape
-            )
-        for cam in self.cameras:
-            if cam not in visual:
-                raise ValueError(
-                    f"camera_keys lists {cam!r}, which is not a camera input feature; available: "
-                    f"{visual}. Fix --policy.camera_keys or map names with --rename_map"
-                )
-        if self.state_key not in self.input_features:
-            states = [k for k, ft in self.input_features.items() if ft.type is FeatureType.STATE]
-            raise ValueError(
-                f"state feature {self.state_key!r} not found in input features (state features: {states}). "
-                "For datasets with several state/action keys (e.g. Galaxea) first run `simvla-merge-keys`, "
-                "or set --policy.state_key"
-            )
-        if "action" not in self.output_features:
-            raise ValueError(
-                f"SimVLA predicts the feature 'action'; output features are {list(self.output_features)}."
-                " Merge per-key actions with `simvla-merge-keys`"
-            )
-        if self.action_layout is not None and sum(d for _, d in self.action_layout) != self.action_dim:
-            raise ValueError(
-                f"action_layout {self.action_layout} does not add up to the action dim {self.action_dim}"
-            )
-        for key in [self.state_key, "action"]:
-            ft = {**self.input_features, **self.output_features}[key]
-            if len(ft.shape) != 1:
-                raise ValueError(f"{key} must be a 1-D vector, got shape {ft.shape}")
+        for key in self.empty_camera_keys:
+            shape = self.input_features[visual[0]].shape if visual else (3, self.image_size, self.image_size)
+            self.input_features[key] = PolicyFeature(type=FeatureType.VISUAL, shape=shape)
+        check_features(self)
 
     @property
     def state_dim(self) -> int:
@@ -326,98 +235,3 @@ class SimVLAConfig(PreTrainedConfig):
         if self.scheduler_warmup_steps > 0:
             return ConstantWithWarmupSchedulerConfig(num_warmup_steps=self.scheduler_warmup_steps)
         return None
-
-
-# --- field rules (used by SimVLAConfig._validate) ---------------------------------------------------
-def _int(lo: int):
-    return lambda v: isinstance(v, int) and not isinstance(v, bool) and lo <= v
-
-
-def _real(lo: float, hi: float = math.inf, lo_open: bool = False):
-    """A finite real number ≥ lo (> lo if lo_open) and < hi: every bounded field is [lo, hi) or (lo, hi)."""
-
-    def accepts(v):
-        return (
-            isinstance(v, int | float)
-            and not isinstance(v, bool)
-            and math.isfinite(v)
-            and (lo < v if lo_open else lo <= v)
-            and v < hi
-        )
-
-    return accepts
-
-
-def _optional(rule):
-    return lambda v: v is None or rule(v)
-
-
-def _one_of(*values):
-    return lambda v: v in values
-
-
-def _each(n: int, rule):
-    return lambda v: len(v) == n and all(rule(x) for x in v)
-
-
-# Field → (accepts the value?, what is accepted). Checked at construction (_validate), so a bad flag fails
-# before any model is built.
-FIELD_RULES = {
-    "chunk_size": (_int(1), "an int ≥ 1"),
-    "n_action_steps": (_int(1), "an int ≥ 1 (and ≤ chunk_size)"),
-    "camera_keys": (
-        _optional(
-            lambda v: len(v) >= 1 and len(set(v)) == len(v) and all(isinstance(k, str) and k for k in v)
-        ),
-        "None or a non-empty list of distinct camera keys",
-    ),
-    "empty_cameras": (_int(0), "an int ≥ 0"),
-    "state_key": (lambda v: isinstance(v, str) and v, "a feature key, e.g. 'observation.state'"),
-    "action_layout": (
-        _optional(lambda v: all(isinstance(k, str) and _int(1)(d) for k, d in v)),
-        "None or [[key, dim ≥ 1], ...]",
-    ),
-    "task_segment": (_optional(_int(-math.inf)), "None or an int index into task.split('@')"),
-    "default_task": (
-        _optional(lambda v: isinstance(v, str) and v.strip()),
-        "None or a non-empty instruction",
-    ),
-    "normalization_eps": (_real(0.0, lo_open=True), "a finite float > 0"),
-    "vlm_model_name": (lambda v: isinstance(v, str) and v, "a hub id or a local directory"),
-    "image_size": (_int(1), "an int ≥ 1 (a multiple of the backbone's patch grid)"),
-    "image_mean": (_each(3, _real(-math.inf)), "3 finite floats"),
-    "image_std": (_each(3, _real(0.0, lo_open=True)), "3 finite floats > 0"),
-    "resize_interpolation": (_one_of("bilinear", "bicubic"), "'bilinear' or 'bicubic'"),
-    "authors_resize_via": (_optional(_int(1)), "None or an int ≥ 1 (the intermediate size, e.g. 224)"),
-    "tokenizer_max_length": (_int(1), "an int ≥ 1"),
-    "head_hidden_size": (_int(1), "an int ≥ 1, or None for the preset's"),
-    "head_depth": (_int(1), "an int ≥ 1, or None for the preset's"),
-    "head_num_heads": (_int(1), "an int ≥ 1, or None for the preset's"),
-    "head_mlp_ratio": (_real(0.0, lo_open=True), "a float > 0"),
-    "head_dropout": (_real(0.0, 1.0), "a float in [0, 1)"),
-    "head_time_dim": (lambda v: _int(2)(v) and v % 2 == 0, "an even int ≥ 2 (cos and sin halves)"),
-    "head_max_len": (_int(2), "an int > chunk_size"),
-    "conditioning": (_one_of(*CONDITIONING_MODES), f"one of {CONDITIONING_MODES}"),
-    "num_inference_steps": (_int(1), "an int ≥ 1"),
-    "time_beta_alpha": (_real(0.0, lo_open=True), "a float > 0 (flow time t ~ Beta(alpha, 1))"),
-    "time_min": (_real(0.0, 1.0), "a float in [0, 1)"),
-    "noise_seed": (_optional(_int(0)), "None or an int ≥ 0"),
-    "action_target_offset": (_int(0), "an int ≥ 0 (targets a[t + offset …]; negative would be the past)"),
-    "optimizer_lr": (_real(0.0, lo_open=True), "a float > 0"),
-    "vlm_lr_multiplier": (_real(0.0), "a float ≥ 0"),
-    "optimizer_betas": (
-        lambda v: len(v) == 2 and all(_real(0.0, 1.0)(b) for b in v),
-        "two floats in [0, 1)",
-    ),
-    "optimizer_eps": (_real(0.0, lo_open=True), "a float > 0"),
-    "optimizer_weight_decay": (_real(0.0), "a float ≥ 0"),
-    "optimizer_grad_clip_norm": (_real(0.0, lo_open=True), "a float > 0"),
-    "scheduler": (_one_of("none", "cosine"), "'none' or 'cosine'"),
-    "scheduler_warmup_steps": (_int(0), "an int ≥ 0"),
-    "scheduler_decay_steps": (_int(1), "an int ≥ 1"),
-    "scheduler_decay_lr": (_real(0.0), "a float ≥ 0"),
-    "vlm_freeze_steps": (_int(0), "an int ≥ 0"),
-    "train_seed": (_optional(_int(0)), "None or an int ≥ 0"),
-    "dtype": (_one_of("bfloat16", "float16", "float32"), "'bfloat16', 'float16' or 'float32'"),
-    "rtc_config": (lambda v: v is None or isinstance(v, RTCConfig), "None or an RTCConfig"),
-}

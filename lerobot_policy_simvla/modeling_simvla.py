@@ -5,13 +5,15 @@
     loss            flow-matching regression of ε − x at a random t (flow_matching.py)
     sample_actions  observe once, then Euler steps over the head's velocity (action_head.py); the
                     tensors-to-actions function, one graph under torch.compile
-`SimVLAPolicy` is the thin LeRobot wrapper around it: input checks and tokenisation (inputs.py), the
-receding-horizon action queue, optimizer groups, the training schedule, checkpoint I/O (checkpoint.py).
+`SimVLAPolicy` is the thin LeRobot wrapper around it: a batch checked (checks.py) and turned into the model's
+inputs (`prepare_inputs`), the receding-horizon action queue, optimizer groups, the training schedule,
+checkpoint I/O (checkpoint.py).
 """
 
 import contextlib
 import logging
 from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -31,13 +33,21 @@ from .checkpoint import (
     resolve_checkpoint_dir,
     vlm_dir_of,
 )
-from .compat import add_to_model_card, nested_compile_region, save_base_policy
+from .checks import batch_layout, check_batch, check_noise, check_rtc, check_same_model, check_values
+from .compat import install_lerobot_patches, save_base_policy
 from .configuration_simvla import SimVLAConfig
 from .cuda_graph import CUDAGraphed
 from .embodiment import adapt_weights, follow_the_dataset, is_fine_tune
-from .inputs import InputPreparer, ModelInputs, image_stats, views_to_pixels
 from .processor_simvla import check_saved_processors
-from .vlm import VLMBackbone, load_backbone, load_tokenizer
+from .vlm import (
+    InstructionTokens,
+    VLMBackbone,
+    authors_pixel_path,
+    image_stats,
+    load_backbone,
+    load_tokenizer,
+    views_to_pixels,
+)
 
 logger = logging.getLogger(__name__)
 # LoRA defaults (lerobot-train --peft.method_type=LORA): adapters on every attention projection of the VLM's
@@ -48,8 +58,6 @@ PEFT_TARGET_MODULES = (
     r"|model\.head\.blocks\.\d+\.(attn|cross_attn)\.(qkv|q|kv|proj)"
 )
 PEFT_FULLY_TRAINED = ["action_encoder", "action_decoder", "context_proj"]
-# LeRobot main renders model cards with a free function: give it SimVLA's section and base model too.
-add_to_model_card(add_simvla_card_section)
 
 
 def head_from_config(config: SimVLAConfig, context_dim: int) -> ActionHead:
@@ -69,6 +77,19 @@ def head_from_config(config: SimVLAConfig, context_dim: int) -> ActionHead:
         conditioning=config.conditioning,
         context_attends_actions=config.context_attends_actions,
     )
+
+
+@dataclass
+class ModelInputs:
+    """A checked batch, as the model reads it (`SimVLAPolicy.prepare_inputs`)."""
+
+    views: tuple[Tensor | None, ...]  # per view slot (config.view_keys): (B, 3, H, W) in [0, 1]; None = blank
+    image_mask: Tensor | None  # (B, V) True = a real view; None = every view is real
+    input_ids: Tensor  # (B, L) instruction tokens, padded to L = tokenizer_max_length
+    text_mask: Tensor | None  # (B, L) True = a real token; None = pads attended too (mask_padding=False)
+    state: Tensor  # (B, d_s) normalised proprio
+    actions: Tensor | None = None  # training target (B, H, d_a), normalised; None at inference
+    action_is_pad: Tensor | None = None  # (B, H) True past the episode end; None = no padding
 
 
 class DeviceConstants(nn.Module):
@@ -107,15 +128,10 @@ class SimVLA(nn.Module):
         if config.gradient_checkpointing:
             vlm.enable_gradient_checkpointing()
             self.head.gradient_checkpointing = True
-        self.inference_velocity = self.velocity
-        if config.cuda_graph:
-            self.inference_velocity = CUDAGraphed(self.head.velocity, self.head)
-
-    @nested_compile_region
-    def velocity(self, ctx: ObservationContext, x_t: Tensor, t: Tensor) -> Tensor:
-        """What each Euler step of a predicted chunk calls (or its CUDA-graph replay, cuda_graph): in the
-        compiled sample_actions, one region compiled once and reused by every step, not unrolled 10 times."""
-        return self.head.velocity(ctx, x_t, t)
+        # What each Euler step of a predicted chunk calls: the head's velocity, or its CUDA-graph replay.
+        self.step_velocity = (
+            CUDAGraphed(self.head.velocity, self.head) if config.cuda_graph else self.head.velocity
+        )
 
     def observe(self, inputs: ModelInputs) -> ObservationContext:
         """Once per chunk: the views resized and normalised, Z_t from the VLM, then the head's context. The
@@ -124,8 +140,8 @@ class SimVLA(nn.Module):
         images = views_to_pixels(inputs.views, self.config, c.image_mean, c.image_std)  # (B, V, 3, S, S)
         vlm_trains = torch.is_grad_enabled() and any(p.requires_grad for p in self.vlm.parameters())
         with torch.set_grad_enabled(vlm_trains):
-            z, z_mask = self.vlm(images, inputs.image_mask, inputs.input_ids, inputs.text_mask)
-        return self.head.observe(z, z_mask, inputs.state)  # z (B, N, D_vlm) → head context
+            z, token_mask = self.vlm(images, inputs.image_mask, inputs.input_ids, inputs.text_mask)
+        return self.head.observe(z, token_mask, inputs.state)  # z (B, N, D_vlm) → head context
 
     def loss(
         self, inputs: ModelInputs, actions: Tensor, is_pad: Tensor | None, reduction: str = "mean"
@@ -148,15 +164,12 @@ class SimVLA(nn.Module):
         `rtc`: LeRobot's Real-Time Chunking arguments; with an RTC processor, LeRobot's euler_integrate runs
         the steps (its guidance toward the previous chunk's leftover assumes the same flow convention)."""
         ctx = self.observe(inputs)
-
-        def velocity(x, t):
-            return self.inference_velocity(ctx, x, t)
-
-        if rtc.get("rtc_processor") is not None:
+        if rtc:
+            velocity = lambda x, t: self.step_velocity(ctx, x, t)  # noqa: E731
             return euler_integrate(velocity, noise, self.config.num_inference_steps, **rtc)
         x, dt = noise, -1.0 / self.config.num_inference_steps
         for t in self.constants.euler_times:
-            x = x + dt * velocity(x, t.expand(x.shape[0]))
+            x = x + dt * self.step_velocity(ctx, x, t.expand(x.shape[0]))
         return x
 
 
@@ -178,6 +191,7 @@ class SimVLAPolicy(PreTrainedPolicy):
         the checkpoint, so nothing is downloaded. Without it, `config.vlm_model_name` is loaded.
         `dataset_meta` (passed by lerobot-train): a merged dataset's key layout is recorded in the config."""
         super().__init__(config)
+        install_lerobot_patches()  # LeRobot main's model card gets SimVLA's section (compat.py)
         if dataset_meta is not None and config.action_layout is None:
             # None unless the dataset was merged by simvla-merge-keys
             layouts = read_layouts(dataset_meta.features) or {}
@@ -187,10 +201,13 @@ class SimVLAPolicy(PreTrainedPolicy):
         source = vlm_dir or config.vlm_model_name
         vlm, self.vlm_config = load_backbone(source, load_weights=config.load_vlm_weights and vlm_dir is None)
         vlm.check_image_size(config.image_size)
-        self.prepare_inputs = InputPreparer(config, load_tokenizer(source))
+        self.instruction_tokens = InstructionTokens(load_tokenizer(source), config)
         self.model = SimVLA(config, vlm)
         # Every save of this config (the policy's, LeRobot main's DCP-only and PEFT checkpoints) writes vlm/.
-        config.vlm_files = (self.vlm_config, self.prepare_inputs.tokenizer)
+        config.vlm_config_and_tokenizer = (self.vlm_config, self.instruction_tokens.tokenizer)
+        # Read once: the config's derived values do not change after the policy is built.
+        self.view_keys, self.chunk_shape = config.view_keys, (config.chunk_size, config.action_dim)
+        self._checked_layout = None  # the last batch layout check_batch passed
         # LeRobot main's FSDP2 reads the wrap units from the class; they depend on the backbone built here.
         type(self)._fsdp_wrap_modules = fsdp_wrap_units(self.model)
         # Training forward passes so far: saved with the weights, it drives vlm_freeze_steps and makes the
@@ -241,7 +258,7 @@ class SimVLAPolicy(PreTrainedPolicy):
 
     def init_rtc_processor(self):
         """lerobot-rollout --inference.type=rtc sets config.rtc_config on a loaded policy, then calls this."""
-        self.config.check_rtc()
+        check_rtc(self.config)
         self.rtc_processor = RTCProcessor(self.config.rtc_config) if self.config.rtc_config else None
 
     def get_optim_params(self) -> list[dict]:
@@ -283,34 +300,46 @@ class SimVLAPolicy(PreTrainedPolicy):
         With RTC enabled, the first `inference_delay` actions are guided onto `prev_chunk_left_over`
         (the previous chunk's unexecuted, normalised actions)."""
         inputs = self.prepare_inputs(batch)
-        device = inputs.state.device
-        if self.config.cuda_graph and device.type != "cuda":
-            raise ValueError(
-                f"cuda_graph=True needs the policy on a CUDA device, but the inputs are on {device}: "
-                "set --policy.device=cuda or leave --policy.cuda_graph off"
-            )
-        shape = (inputs.state.shape[0], self.config.chunk_size, self.config.action_dim)
+        device, shape = inputs.state.device, (inputs.state.shape[0], *self.chunk_shape)
         if noise is None:
             noise = torch.randn(shape, device=device, generator=self._noise_source(device))
-        elif not isinstance(noise, Tensor) or tuple(noise.shape) != shape or not noise.is_floating_point():
-            got = f"{tuple(noise.shape)} {noise.dtype}" if isinstance(noise, Tensor) else type(noise).__name__
-            raise ValueError(
-                f"noise is {got}, expected a float tensor of shape {shape} = (batch, chunk_size, "
-                "action_dim): one standard-normal sample per action of the chunk"
-            )
+        else:
+            check_noise(noise, shape)
+        rtc = {}  # LeRobot's RTC arguments, when lerobot-rollout --inference.type=rtc attached its processor
+        if self.rtc_processor is not None:
+            rtc = dict(rtc_processor=self.rtc_processor, rtc_enabled=self.config.rtc_enabled)
+            rtc |= dict(inference_delay=inference_delay, prev_chunk_left_over=prev_chunk_left_over)
+            rtc |= dict(execution_horizon=execution_horizon)
         # no_grad inside the body, not as a decorator: mutmut (docs/mutation_testing.md) skips decorated code.
         # Under bf16 inference, autocast casts the fp32 inputs of the matmuls (noise, state, time embedding).
         with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.inference_only):
-            actions = self.sample_actions(
-                inputs,
-                noise.float().to(device),
-                rtc_processor=self.rtc_processor,
-                rtc_enabled=self.config.rtc_enabled,
-                inference_delay=inference_delay,
-                prev_chunk_left_over=prev_chunk_left_over,
-                execution_horizon=execution_horizon,
-            )
+            actions = self.sample_actions(inputs, noise.float().to(device), **rtc)
         return actions.float()
+
+    def prepare_inputs(self, batch: dict, targets: bool = False) -> ModelInputs:
+        """A batch as the model's inputs. Its structure is checked once per layout (check_batch), its values
+        on every batch, with the one host sync (check_values); `targets` (training): the action chunk too."""
+        c = self.config
+        layout = batch_layout(batch, targets)
+        if layout != self._checked_layout:
+            check_batch(c, batch, targets)
+            self._checked_layout = layout
+        state = batch[c.state_key].float()
+        given = {key: batch[key].float() for key in self.view_keys if key in batch}
+        actions = batch["action"].float() if targets else None
+        check_values({c.state_key: state} | ({"action": actions} if targets else {}), given)
+        if c.authors_resize_via is not None:
+            given = {k: authors_pixel_path(v, c.authors_resize_via, c.image_size) for k, v in given.items()}
+        views = [given.get(key) for key in self.view_keys]  # None: a blank slot
+        image_mask = None
+        if None in views:  # made on the device (no host data to copy): False in the blank slots
+            image_mask = state.new_ones(state.shape[0], len(views), dtype=torch.bool)
+            for i in [i for i, v in enumerate(views) if v is None]:
+                image_mask[:, i] = False
+        input_ids, text_mask = self.instruction_tokens(batch.get("task"), state.shape[0], state.device)
+        text_mask = text_mask if c.mask_padding else None
+        is_pad = batch.get("action_is_pad") if targets else None
+        return ModelInputs(tuple(views), image_mask, input_ids, text_mask, state, actions, is_pad)
 
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
         """Receding horizon: predict a chunk, execute its first n_action_steps, then re-plan."""
@@ -487,20 +516,3 @@ class SimVLAPolicy(PreTrainedPolicy):
         policy.to(config.device)
         policy.eval()
         return policy
-
-
-def check_same_model(config: SimVLAConfig, saved: SimVLAConfig, fine_tune: bool) -> None:
-    """What a loaded checkpoint cannot change: its backbone (its weights are in the checkpoint) and, except
-    in a fine-tune, its chunk_size (the context's position embeddings follow the H action positions)."""
-    if config.vlm_model_name != saved.vlm_model_name:
-        raise ValueError(
-            f"vlm_model_name={config.vlm_model_name!r}, but this checkpoint's VLM is "
-            f"{saved.vlm_model_name!r} (its weights are in the checkpoint): drop --policy.vlm_model_name, or "
-            "train another backbone from scratch with --policy.type=simvla"
-        )
-    if not fine_tune and config.chunk_size != saved.chunk_size:
-        raise ValueError(
-            f"chunk_size={config.chunk_size}, but this checkpoint was trained with {saved.chunk_size}: its "
-            "position embeddings fit that horizon. Change --policy.n_action_steps instead, or fine-tune "
-            "with lerobot-train --policy.path=<checkpoint> --policy.chunk_size=N"
-        )

@@ -12,7 +12,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature
 from lerobot.processor import (
     NormalizerProcessorStep,
     PolicyAction,
@@ -26,62 +25,10 @@ from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME, POLICY_PR
 from safetensors import SafetensorError
 from safetensors.torch import load_file
 
+from .checks import check_stats
 from .configuration_simvla import SimVLAConfig
 
 logger = logging.getLogger(__name__)
-FIX_SAVED_STATS = "re-save the processors from the dataset's stats"
-FIX_DATASET_STATS = "recompute the dataset stats"
-REQUIRED_STATS = {
-    NormalizationMode.MEAN_STD: ("mean", "std"),
-    NormalizationMode.MIN_MAX: ("min", "max"),
-    NormalizationMode.QUANTILES: ("q01", "q99"),
-    NormalizationMode.QUANTILE10: ("q10", "q90"),
-}
-
-
-def check_stats(
-    features: dict[str, PolicyFeature], norm_map: dict, stats: dict | None, source: str = ""
-) -> None:
-    """Every feature with a non-identity normalization needs finite stats of the feature's shape; a negative
-    spread is corrupt, and a constant state dimension would blow up at eval (a constant action is fine).
-    `source` names where the stats came from (a saved processor file) in the messages."""
-    where = f"{source}: " if source else ""  # pragma: no mutate (message text)
-    fix = FIX_SAVED_STATS if source else FIX_DATASET_STATS  # pragma: no mutate (message text)
-    for key, ft in features.items():
-        mode = NormalizationMode(norm_map.get(ft.type.value, NormalizationMode.IDENTITY))
-        if mode is NormalizationMode.IDENTITY:
-            continue
-        names = REQUIRED_STATS[mode]
-        entry = (stats or {}).get(key)
-        if entry is None or any(n not in entry for n in names):
-            raise ValueError(
-                f"{where}normalization stats {names} for {key!r} ({mode.value}) are missing. Train from a "
-                "LeRobot dataset (its meta/stats.json), load a checkpoint whose processors hold them, or set "
-                f"--policy.normalization_mapping to IDENTITY for {ft.type.value} on purpose"
-            )
-        # in float32, as LeRobot's (un)normalizer holds them: a std of 1e39 is finite in float64 only
-        lo, hi = (torch.as_tensor(entry[n], dtype=torch.float32) for n in names)
-        if lo.shape != ft.shape or hi.shape != ft.shape:
-            raise ValueError(
-                f"{where}stats for {key!r} have shape {tuple(lo.shape)}, the feature has {ft.shape}: {fix}"
-            )
-        if not (torch.isfinite(lo).all() and torch.isfinite(hi).all()):
-            raise ValueError(f"{where}stats for {key!r} contain NaN or inf: {fix}")
-        spread = hi if mode is NormalizationMode.MEAN_STD else hi - lo
-        if (spread < 0).any():
-            raise ValueError(
-                f"{where}stats for {key!r} have a negative {'std' if names[1] == 'std' else 'range'} in dims "
-                f"{(spread < 0).nonzero().flatten().tolist()}: the stats are corrupt, {fix}"
-            )
-        constant = (spread == 0).nonzero().flatten().tolist()
-        if constant and ft.type is FeatureType.STATE:
-            raise ValueError(
-                f"{where}stats for {key!r} have zero spread in dims {constant}: any eval value off the "
-                "training constant would be divided by ~eps. Drop those dims from the state, or use IDENTITY"
-            )
-        if constant and not source:  # said once, of the dataset: each checked step re-checks a saved copy
-            # an action dim that never moved (e.g. a scripted expert's rotation): output as the constant
-            logger.warning("constant action dims %s of %r: the policy outputs that constant", constant, key)
 
 
 class _CheckedStats:
@@ -133,9 +80,15 @@ def load_stats_file(file: Path) -> dict[str, dict]:
 
 
 def check_saved_processors(directory: Path, config: SimVLAConfig) -> None:
-    """A checkpoint saved before the checked steps holds LeRobot's own (un)normalizer, which loads its
-    stats file unchecked: loading the policy from the same directory checks them first."""
+    """The saved processors' stats, checked when the policy loads from `directory`, before LeRobot's loader
+    builds the steps (lerobot-eval, lerobot-rollout, the policy server and a resume load the policy first).
+
+    Today's checked steps: built here as LeRobot's loader builds them, so the same check and message, but
+    raised as it is; the loader would raise it inside its own ValueError, after the step's whole config
+    (`DataProcessorPipeline._instantiate_step`). A checkpoint saved before the checked steps holds
+    LeRobot's own (un)normalizer, which loads its stats file unchecked: its stats are checked here."""
     features = {**config.input_features, **config.output_features}
+    checked = {f"{c.__module__}.{c.__name__}": c for c in (normalizer_processor, unnormalizer_processor)}
     for pipeline in (POLICY_PREPROCESSOR_DEFAULT_NAME, POLICY_POSTPROCESSOR_DEFAULT_NAME):
         spec_file = Path(directory) / f"{pipeline}.json"
         if not spec_file.is_file():
@@ -145,6 +98,14 @@ def check_saved_processors(directory: Path, config: SimVLAConfig) -> None:
         except (json.JSONDecodeError, KeyError) as e:
             raise ValueError(f"{spec_file} is not a processor pipeline file ({e}): re-download it") from e
         for step in steps:
+            if step.get("class") in checked:
+                try:
+                    checked[step["class"]](**step.get("config", {}))  # raises on bad stats
+                except TypeError as e:  # a config the step does not take
+                    raise ValueError(
+                        f"{spec_file}: a corrupt {step['class']} step ({e}): re-download it"
+                    ) from e
+                continue
             if step.get("registry_name") not in ("normalizer_processor", "unnormalizer_processor"):
                 continue
             stats_file = Path(directory) / str(step.get("state_file"))

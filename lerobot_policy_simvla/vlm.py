@@ -2,13 +2,25 @@
 
 A backbone only has to turn (images, text ids) into a token sequence. Adding another Hugging Face VLM
 means one more small class here and an entry in BACKBONES; the action head never changes.
+
+What the VLM reads is made here too, inside the policy: the views resized and normalised (`views_to_pixels`,
+on the device, inside the compiled graph) and the instruction tokenised (`InstructionTokens`), with the
+tokenizer saved in every checkpoint (vlm/), so train and eval cannot preprocess differently.
 """
 
+import logging
 from pathlib import Path
 
+import numpy as np
 import torch
-from torch import nn
+import torch.nn.functional as F
+from PIL import Image
+from torch import Tensor, nn
 from transformers import AutoConfig, AutoModel, AutoTokenizer, PretrainedConfig, PreTrainedModel
+
+from .checks import check_tasks, instruction_text
+
+logger = logging.getLogger(__name__)
 
 
 class VLMBackbone(nn.Module):
@@ -29,7 +41,7 @@ class VLMBackbone(nn.Module):
     def text_embeddings(self, input_ids: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
 
-    def fuse(self, embeds: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    def fuse(self, embeds: torch.Tensor, token_mask: torch.Tensor | None) -> torch.Tensor:
         raise NotImplementedError
 
     def forward(self, images, image_mask, input_ids, text_mask):
@@ -37,13 +49,13 @@ class VLMBackbone(nn.Module):
         views = self.view_tokens(images.flatten(0, 1))  # (B·V, T, D): T tokens per view
         tokens_per_view = views.shape[1]
         views = views.reshape(b, v * tokens_per_view, views.shape[2])  # (B, V·T, D)
-        mask = None
-        if text_mask is not None or image_mask is not None:  # padded text, or blank (absent) views
+        token_mask = None
+        if text_mask is not None or image_mask is not None:  # padded text, or blank views
             text_mask = torch.ones_like(input_ids, dtype=torch.bool) if text_mask is None else text_mask
             image_mask = images.new_ones(b, v, dtype=torch.bool) if image_mask is None else image_mask
-            mask = torch.cat([image_mask.repeat_interleave(tokens_per_view, dim=1), text_mask], dim=1)
+            token_mask = torch.cat([image_mask.repeat_interleave(tokens_per_view, dim=1), text_mask], dim=1)
         embeds = torch.cat([views, self.text_embeddings(input_ids).to(views.dtype)], dim=1)  # (B, V·T + L, D)
-        return self.fuse(embeds, mask), mask
+        return self.fuse(embeds, token_mask), token_mask
 
     def enable_gradient_checkpointing(self) -> None:
         """Let every Hugging Face sub-model that supports it recompute its layers in backward."""
@@ -89,9 +101,9 @@ class SmolVLMBackbone(VLMBackbone):
     def text_embeddings(self, input_ids):
         return self.model.text_model.get_input_embeddings()(input_ids)
 
-    def fuse(self, embeds, mask):
+    def fuse(self, embeds, token_mask):
         return self.model.text_model(
-            inputs_embeds=embeds, attention_mask=mask, use_cache=False
+            inputs_embeds=embeds, attention_mask=token_mask, use_cache=False
         ).last_hidden_state
 
 
@@ -127,8 +139,8 @@ class Florence2Backbone(VLMBackbone):
     def text_embeddings(self, input_ids):
         return self.encoder.embed_tokens(input_ids)
 
-    def fuse(self, embeds, mask):
-        return self.encoder(inputs_embeds=embeds, attention_mask=mask).last_hidden_state
+    def fuse(self, embeds, token_mask):
+        return self.encoder(inputs_embeds=embeds, attention_mask=token_mask).last_hidden_state
 
 
 BACKBONES = {"idefics3": SmolVLMBackbone, "smolvlm": SmolVLMBackbone, "florence2": Florence2Backbone}
@@ -153,3 +165,75 @@ def load_tokenizer(source: str | Path):
             f"tokenizer of {source!r} has no pad token; SimVLA pads instructions to a fixed length"
         )
     return tokenizer
+
+
+class InstructionTokens:
+    """Instructions → (ids, mask) (B, L) on the device: each distinct instruction is tokenised once, and a
+    batch of them goes to the device once, so the chunks of an episode copy nothing from the host."""
+
+    def __init__(self, tokenizer, config):
+        self.tokenizer, self.config = tokenizer, config
+        self._encoded: dict[str, tuple[list[int], list[int]]] = {}
+        self._last: tuple = (None, None, None)  # (tasks, batch size, device), ids, mask of the last batch
+
+    def __call__(self, tasks, batch_size: int, device) -> tuple[Tensor, Tensor]:
+        key = (tasks if tasks is None or isinstance(tasks, str) else tuple(tasks), batch_size, device)
+        if self._last[0] != key:
+            ids, masks = zip(
+                *[self.encode(t) for t in check_tasks(self.config, tasks, batch_size)], strict=True
+            )
+            ids = torch.tensor(ids, device=device)
+            self._last = (key, ids, torch.tensor(masks, device=device, dtype=torch.bool))
+        return self._last[1], self._last[2]
+
+    def encode(self, task: str) -> tuple[list[int], list[int]]:
+        """One task string padded or truncated to tokenizer_max_length (a truncation is logged once)."""
+        if task not in self._encoded:
+            text, length = instruction_text(self.config, task), self.config.tokenizer_max_length
+            # One call: the first row is the padded/truncated encoding, any further row is what was cut off.
+            enc = self.tokenizer(
+                text, padding="max_length", truncation=True, max_length=length, return_overflowing_tokens=True
+            )
+            if len(enc["input_ids"]) > 1:
+                logger.warning(
+                    "instruction %r is longer than tokenizer_max_length=%d tokens and was truncated",
+                    text,
+                    length,
+                )
+            self._encoded[task] = (enc["input_ids"][0], enc["attention_mask"][0])
+        return self._encoded[task]
+
+
+def image_stats(config) -> tuple[Tensor, Tensor]:
+    """The image mean and std of the config as (1, 1, 3, 1, 1) float32 tensors (the model keeps them on its
+    device: SimVLA.constants)."""
+    return tuple(
+        torch.tensor(v, dtype=torch.float32).view(1, 1, 3, 1, 1)
+        for v in (config.image_mean, config.image_std)
+    )
+
+
+def views_to_pixels(views: tuple[Tensor | None, ...], config, mean: Tensor, std: Tensor) -> Tensor:
+    """(B, V, 3, S, S) VLM input: each view resized to image_size, a blank slot all zeros, then the image
+    `mean` / `std` (1, 1, 3, 1, 1). Runs inside the model (and its compiled graph), on the device."""
+    size, mode = (config.image_size, config.image_size), config.resize_interpolation
+    shown = [v for v in views if v is not None][0]
+    blank = shown.new_zeros(shown.shape[0], 3, *size)
+    resized = [
+        blank if v is None
+        else v if v.shape[-2:] == size
+        else F.interpolate(v, size=size, mode=mode, antialias=True, align_corners=False)
+        for v in views
+    ]  # fmt: skip
+    return (torch.stack(resized, dim=1) - mean) / std
+
+
+def authors_pixel_path(images: Tensor, via: int, size: int) -> Tensor:
+    """(B, 3, H, W) in [0, 1] → (B, 3, size, size) as the authors' LIBERO serving makes it: back to the uint8
+    frame, PIL bilinear to `via`, then to `size` (uint8 in between), exactly, with PIL itself."""
+    out = []
+    for frame in images:
+        u8 = (frame.clamp(0, 1) * 255).round().to(torch.uint8).permute(1, 2, 0).cpu().numpy()
+        pil = Image.fromarray(u8).resize((via, via), Image.BILINEAR).resize((size, size), Image.BILINEAR)
+        out.append(torch.from_numpy(np.asarray(pil).copy()).permute(2, 0, 1))
+    return torch.stack(out).to(images.device, torch.float32) / 255

@@ -2,8 +2,8 @@
 
 Why: mutmut forks every mutant from a process that has already imported the code. Two kinds of result are
 then unreliable (docs/mutation_testing.md):
-- a mutant in a function that runs at import time (the config's FIELD_RULES are built by `_int`,
-  `_optional`, ... when the module loads) is never active in the forked test, so it "survives";
+- a mutant in a function that runs at import time (a module-level table built by a function call when
+  the module loads) is never active in the forked test, so it "survives";
 - a forked torch process can hang on a lock that was held at fork time, so a mutant "times out" whatever
   the tests would say.
 Here each mutant runs in a new interpreter with MUTANT_UNDER_TEST set before anything is imported: killed

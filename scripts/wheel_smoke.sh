@@ -2,7 +2,7 @@
 # The release as a pip user gets it: build the wheel and sdist (twine check), install the wheel (not
 # editable) into a fresh venv, then, from a folder outside the repository, train with a packaged preset
 # (`simvla-preset libero`) made offline and tiny by overrides, and evaluate the checkpoint with lerobot-eval.
-# Fails on a warning of ours in the install or a traceback / torchcodec block in the logs.
+# Fails on a warning of ours in the install or a traceback in the logs (but LeRobot's own torchcodec block).
 # Usage: bash scripts/wheel_smoke.sh [work dir]   (.ci/run runs it; about 4 min, most of it pip copying torch)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -17,8 +17,10 @@ rm -rf "$WORK/dist"
 ! grep -qi "deprecat" "$WORK/build.log" || { grep -i -A3 deprecat "$WORK/build.log"; fail "the build warns (above)"; }
 "$BUILD_PY" -m twine check --strict "$WORK"/dist/* || fail "twine check"
 WHEEL=$(ls "$WORK"/dist/lerobot_policy_simvla-*.whl)
-# (no `grep -q` after a pipe: under pipefail the writer's SIGPIPE would decide the result)
-unzip -Z1 "$WHEEL" | grep -x "lerobot_policy_simvla/presets/simvla_libero.json" >/dev/null || fail "the wheel lacks the presets"
+# the presets (configs/ of the repository) once, inside the package (no `grep -q` after a pipe: under
+# pipefail the writer's SIGPIPE would decide the result)
+LIBERO=$(unzip -Z1 "$WHEEL" | grep "simvla_libero\.json$" || true)
+[ "$LIBERO" = "lerobot_policy_simvla/configs/simvla_libero.json" ] || fail "the wheel's libero preset is '$LIBERO'"
 
 rm -rf "$WORK/venv"
 source scripts/find_python312.sh
@@ -50,7 +52,9 @@ for episode in range(2):
     ds.save_episode()
 ds.finalize()
 EOF
-"$BIN/lerobot-train" --config_path="$("$BIN/simvla-preset" libero)" \
+PRESET=$("$BIN/simvla-preset" libero)
+[[ $PRESET == "$WORK/venv/"* ]] || fail "simvla-preset libero gives $PRESET, not the installed file"
+"$BIN/lerobot-train" --config_path="$PRESET" \
   --dataset.repo_id=local/tiny --dataset.root=dataset --dataset.image_transforms.enable=false \
   --policy.vlm_model_name=vlm --policy.load_vlm_weights=false --policy.image_size=64 \
   --policy.head_hidden_size=32 --policy.head_depth=2 --policy.head_num_heads=4 --policy.device=cpu \
@@ -59,8 +63,10 @@ EOF
 "$BIN/lerobot-eval" --policy.path=train/checkpoints/last/pretrained_model --env.type=dataset_replay \
   --env.repo_id=local/tiny --env.root=dataset --env.episodes="[1]" --eval.n_episodes=1 --eval.batch_size=1 --output_dir=eval \
   >eval.log 2>&1 || { tail -50 eval.log; fail "lerobot-eval"; }
-for log in train.log eval.log; do
-  ! grep -q "Traceback\|Likely causes" "$log" || { grep -B2 -A20 "Traceback\|Likely causes" "$log"; fail "$log"; }
+for log in train.log eval.log; do  # LeRobot's own torchcodec block (no FFmpeg here) left out: lerobot_versions.md
+  perl -0pe "s/[^\n]*Could not load libtorchcodec.*?Falling back to 'pyav' as a default decoder\.//sg" "$log" \
+    >"$log.ours"
+  ! grep -q "Traceback\|Likely causes" "$log.ours" || { grep -B2 -A20 "Traceback\|Likely causes" "$log.ours"; fail "$log"; }
 done
 grep -q "step:2 " train.log || fail "train.log has no step 2"
 "$BIN/python" -c "import json; n = json.load(open('eval/eval_info.json'))['overall']['n_episodes']; assert n == 1, n"

@@ -10,7 +10,7 @@ from conftest import make_batch, make_config, render_card, run_cli, tiny_policy_
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
 from lerobot_policy_simvla import SimVLAPolicy, modeling_simvla
-from lerobot_policy_simvla.inputs import image_stats, views_to_pixels
+from lerobot_policy_simvla.vlm import image_stats, views_to_pixels
 
 
 def tiny_policy(vlm_dir, **overrides) -> SimVLAPolicy:
@@ -112,7 +112,7 @@ def test_absent_views_are_blank_and_masked_out_of_the_vlm(tiny_smolvlm, monkeypa
     with pytest.raises(KeyError, match="--policy.empty_cameras=1"):
         tiny_policy(tiny_smolvlm).prepare_inputs(batch)
     policy = tiny_policy(tiny_smolvlm, empty_cameras=1)
-    assert policy.config.views == [
+    assert policy.config.view_keys == [
         "observation.images.image",
         "observation.images.image2",
         "observation.images.empty_camera_0",

@@ -11,7 +11,7 @@ from conftest import make_batch, make_config, run_cli
 from safetensors.torch import load_file, save_file
 
 from lerobot_policy_simvla import SimVLAConfig, SimVLAPolicy
-from lerobot_policy_simvla.inputs import PIXEL_TOLERANCE
+from lerobot_policy_simvla.checks import FIX_CONSTANT_STATE, FIX_SAVED_STATS, PIXEL_TOLERANCE
 from lerobot_policy_simvla.processor_simvla import make_simvla_pre_post_processors
 
 
@@ -240,12 +240,12 @@ def test_truncation_is_logged_once(policy, caplog):
 
 
 def test_truncation_is_logged_from_the_first_token_cut_and_not_before(policy, caplog):
-    limit, count = policy.config.tokenizer_max_length, policy.prepare_inputs.tokenizer
+    limit, count = policy.config.tokenizer_max_length, policy.instruction_tokens.tokenizer
     words = next(n for n in range(1, 200) if len(count(" ".join(["pick"] * n))["input_ids"]) > limit)
     for n, cut in [(words - 1, False), (words, True)]:  # fits exactly / one token too many
         caplog.clear()
         with caplog.at_level(logging.WARNING):
-            policy.prepare_inputs._tokenize_one(" ".join(["pick"] * n))
+            policy.instruction_tokens.encode(" ".join(["pick"] * n))
         assert any("truncated" in r.message for r in caplog.records) == cut, n
 
 
@@ -254,7 +254,7 @@ def test_the_batchs_own_task_wins_over_default_task_and_pad_flags_are_no_cameras
     policy = SimVLAPolicy(make_config(tiny_smolvlm, default_task="stack the blocks"))
     batch = make_batch() | {"observation.images.image_is_pad": torch.zeros(2, dtype=torch.bool)}
     ids = policy.prepare_inputs(batch).input_ids
-    assert ids[0].tolist() == policy.prepare_inputs._tokenize_one(batch["task"][0])[0]
+    assert ids[0].tolist() == policy.instruction_tokens.encode(batch["task"][0])[0]
 
 
 def test_task_segments_and_the_default_task(tiny_smolvlm):
@@ -263,7 +263,7 @@ def test_task_segments_and_the_default_task(tiny_smolvlm):
 
     def tokens(config_overrides, task):
         policy = SimVLAPolicy(make_config(tiny_smolvlm, **config_overrides))
-        return policy.prepare_inputs._tokenize_one(task)
+        return policy.instruction_tokens.encode(task)
 
     english = tokens({}, "put it on the plate")
     for segment in (-1, 1):
@@ -338,7 +338,7 @@ def test_quantile_normalization_needs_quantiles(tiny_smolvlm):
 def test_min_max_stats_are_checked_by_their_range(tiny_smolvlm):
     from lerobot.configs import NormalizationMode
 
-    from lerobot_policy_simvla.processor_simvla import check_stats
+    from lerobot_policy_simvla.checks import check_stats
 
     features = make_config(tiny_smolvlm).input_features
     state = {"observation.state": features["observation.state"]}
@@ -561,13 +561,26 @@ PROCESSOR_CASES = {
 }
 
 
+PROCESSOR_REASONS = {  # case: the file, the feature and the fix its message names in its first 300 characters
+    "state stats removed": (PRE_STATS, "'observation.state'", FIX_SAVED_STATS),
+    "action stats removed": (POST_STATS, "'action'", FIX_SAVED_STATS),
+    "NaN std": (POST_STATS, "'action'", FIX_SAVED_STATS),
+    "zero state std": (PRE_STATS, "'observation.state'", FIX_CONSTANT_STATE),
+    "1-element stats": (POST_STATS, "'action'", FIX_SAVED_STATS),
+    "wrong dimension": (PRE_STATS, "'action'", FIX_SAVED_STATS),
+    "zero-byte file": (PRE_STATS, "", "re-download or re-save it"),  # no feature: the file does not parse
+    "file missing": (POST_STATS, "", "re-download it"),
+}
+
+
 @pytest.mark.parametrize("case", PROCESSOR_CASES)
 def test_bad_saved_processors_fail_when_the_policy_loads(saved_with_processors, tmp_path, case):
     edit, message = PROCESSOR_CASES[case]
     path = corrupted_copy(saved_with_processors, tmp_path, edit)
     with pytest.raises((ValueError, FileNotFoundError), match=message) as err:
         SimVLAPolicy.from_pretrained(path)
-    assert "normalizer_processor.safetensors" in str(err.value)  # names the file
+    head = str(err.value)[:300]  # the reason first (today's steps: tests/test_processor_stats.py)
+    assert all(part in head for part in PROCESSOR_REASONS[case]), str(err.value)
 
 
 def test_intact_saved_processors_load(saved_with_processors):

@@ -102,7 +102,7 @@ def test_compiled_model_on_frozen_bf16_weights_matches_eager_bf16(tiny_smolvlm):
     assert (eager - compiled).abs().max() <= 0.02, (eager - compiled).abs().max()
 
 
-def masked_reference(head: ActionHead, z, z_mask, state, x_t, t):
+def masked_reference(head: ActionHead, z, token_mask, state, x_t, t):
     """Full [actions | context] sequence with an explicit (S × S) mask: context rows never see actions."""
     from lerobot_policy_simvla.action_head import time_embedding
 
@@ -114,7 +114,7 @@ def masked_reference(head: ActionHead, z, z_mask, state, x_t, t):
     n = x.shape[1]
     allowed = torch.ones(b, n, n, dtype=torch.bool)
     allowed[:, h:, :h] = False  # context queries cannot attend action keys
-    allowed &= torch.cat([torch.ones(b, h, dtype=torch.bool), z_mask], 1)[:, None, :]
+    allowed &= torch.cat([torch.ones(b, h, dtype=torch.bool), token_mask], 1)[:, None, :]
     for blk in head.blocks:
         q, k, v = blk.attn.qkv(blk.norm1(x)).view(b, n, 3, 4, -1).permute(2, 0, 3, 1, 4)
         scores = (q @ k.transpose(-1, -2)) / math.sqrt(q.shape[-1])
@@ -318,7 +318,7 @@ def test_the_second_chunk_of_an_episode_reads_the_device_once(tiny_smolvlm, monk
     sites = count_plugin_syncs(monkeypatch)
     for _ in range(policy.config.n_action_steps):  # the second chunk, and the queue it fills
         policy.select_action(batch)
-    assert len(sites) == 1 and "inputs.py" in sites[0], sites
+    assert len(sites) == 1 and "checks.py" in sites[0], sites
 
 
 def test_a_nan_arriving_mid_episode_still_fails_with_its_key(tiny_smolvlm):

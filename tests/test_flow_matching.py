@@ -30,7 +30,7 @@ def test_euler_integrates_a_constant_field_exactly(tiny_smolvlm, steps):
         calls.append(t.clone())
         return eps - x
 
-    policy.model.inference_velocity = velocity
+    policy.model.step_velocity = velocity
     with torch.no_grad():
         out = policy.model.sample_actions(policy.prepare_inputs(make_batch()), eps.clone())
     assert torch.allclose(out, x, atol=1e-5)

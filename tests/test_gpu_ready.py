@@ -57,7 +57,7 @@ def test_the_second_chunk_copies_nothing_from_the_host(tiny_smolvlm, monkeypatch
         del batch["observation.images.image2"]  # its slot is blank: the view mask is made on the device
     made, syncs = second_chunk(policy, batch, monkeypatch)
     assert made["plugin"] == 0 and sum(made.values()) <= 1, made
-    assert len(syncs) == 1 and "inputs.py" in syncs[0], syncs
+    assert len(syncs) == 1 and "checks.py" in syncs[0], syncs
 
 
 def test_with_rtc_lerobots_loop_makes_one_time_tensor_per_euler_step(tiny_smolvlm, monkeypatch):
@@ -79,7 +79,7 @@ def test_the_own_euler_loop_gives_lerobots_actions_bit_for_bit(tiny_smolvlm, bf1
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         ours = policy.model.sample_actions(inputs, noise)
         ctx = policy.model.observe(inputs)
-        theirs = euler_integrate(lambda x, t: policy.model.velocity(ctx, x, t), noise, 10)
+        theirs = euler_integrate(lambda x, t: policy.model.head.velocity(ctx, x, t), noise, 10)
     assert torch.equal(ours, theirs)
 
 
@@ -110,7 +110,7 @@ def test_a_training_step_reads_the_device_once(tiny_smolvlm, monkeypatch, freeze
     step()  # the first step reads the saved pass count once
     syncs = count_plugin_syncs(monkeypatch)
     assert step() == {}
-    assert len(syncs) == 1 and "inputs.py" in syncs[0], syncs
+    assert len(syncs) == 1 and "checks.py" in syncs[0], syncs
     assert int(policy.training_forward_passes) == policy._forward_passes() == 2
 
 

@@ -53,7 +53,7 @@ def reachable(start: str) -> set[str]:
 def test_the_modeling_module_reaches_no_tool():
     reached = reachable("lerobot_policy_simvla.modeling_simvla")
     assert (
-        "lerobot_policy_simvla.inputs" in reached and "lerobot_policy_simvla.vlm" in reached
+        "lerobot_policy_simvla.checks" in reached and "lerobot_policy_simvla.vlm" in reached
     )  # the walk works
     tools = sorted(m for m in reached if m.split(".")[1] in TOOL_PACKAGES)
     assert not tools, f"the policy core imports tool modules: {tools}"

@@ -19,7 +19,7 @@ import torch
 from conftest import make_batch, make_config, run_cli, tiny_policy_flags, train_two_steps
 from lerobot.policies.pretrained import PreTrainedPolicy
 
-from lerobot_policy_simvla import SimVLAPolicy
+from lerobot_policy_simvla import SimVLAPolicy, compat
 from lerobot_policy_simvla.compat import CARD_IS_A_POLICY_METHOD, SAVE_TAKES_STATE_DICT
 
 ON_MAIN = hasattr(PreTrainedPolicy, "drop_queued_actions")  # the newest of main's policy hooks used here
@@ -85,8 +85,8 @@ def lerobot_contract() -> dict[str, bool]:
         and "from .constants import SUPPORTED_POLICIES" in server
         and "\ndef serve(" in server
     )
-    c["the torchcodec fallback message of get_safe_default_video_backend (__init__.py)"] = (
-        "'torchcodec' is installed but cannot be loaded"
+    c["get_safe_default_video_backend's torchcodec fallback line (the train test's log check)"] = (
+        "Falling back to 'pyav' as a default decoder."
         in inspect.getsource(import_utils.get_safe_default_video_backend)
     )
     if CARD_IS_A_POLICY_METHOD:  # LeRobot 0.6.1
@@ -97,9 +97,9 @@ def lerobot_contract() -> dict[str, bool]:
     else:
         from lerobot.common import train_utils
 
-        c["train_utils.generate_model_card(model_cfg, cfg, dataset_meta) (compat.add_to_model_card)"] = (
-            _parameters(train_utils.generate_model_card) == ["model_cfg", "cfg", "dataset_meta"]
-            and "generate_model_card(" in inspect.getsource(train_utils.publish_trained_model)
+        takes = _parameters(train_utils.generate_model_card) == ["model_cfg", "cfg", "dataset_meta"]
+        c["train_utils.generate_model_card(model_cfg, cfg, dataset_meta) (compat.py wraps it)"] = (
+            takes and "generate_model_card(" in inspect.getsource(train_utils.publish_trained_model)
         )
     if ON_MAIN:
         from lerobot.distributed import factory
@@ -128,6 +128,57 @@ def test_canary_lerobot_names_and_signatures_the_plugin_relies_on():
 def test_the_compat_flags_match_this_lerobot():
     assert SAVE_TAKES_STATE_DICT is (not ON_MAIN)
     assert CARD_IS_A_POLICY_METHOD is (not ON_MAIN)
+
+
+NOTHING_REPLACED = """
+import inspect, logging, sys
+from pathlib import Path
+import lerobot_policy_simvla
+
+plugin = Path(lerobot_policy_simvla.__file__).parent
+
+def ours(value):  # a function of the plugin's, or a wrapper around one
+    try:
+        fns = [f for f in (value, inspect.unwrap(value)) if hasattr(f, "__code__")]
+        return any(Path(f.__code__.co_filename).is_relative_to(plugin) for f in fns)
+    except Exception:
+        return False
+
+replaced = []
+for name, module in list(sys.modules.items()):
+    if name.split(".")[0] != "lerobot":
+        continue
+    for attr, value in list(vars(module).items()):
+        if isinstance(value, type) and value.__module__ == name:  # a LeRobot class: its methods too
+            replaced += [f"{name}.{attr}.{m}" for m, v in vars(value).items() if ours(v)]
+        elif ours(value):
+            replaced.append(f"{name}.{attr}")
+filters = {n: lg.filters for n, lg in logging.Logger.manager.loggerDict.items()
+           if n.split(".")[0] == "lerobot" and isinstance(lg, logging.Logger) and lg.filters}
+print("REPLACED", replaced, "FILTERS", filters)
+"""
+
+
+def test_importing_the_plugin_replaces_nothing_of_lerobots_and_adds_no_log_filter():
+    """What LeRobot holds after `import lerobot_policy_simvla` (as its CLIs import plugins): no function of
+    the plugin's in place of one of LeRobot's, on a module or a class, and no filter on its loggers."""
+    proc = subprocess.run(
+        [sys.executable, "-c", NOTHING_REPLACED], capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "REPLACED [] FILTERS {}" in proc.stdout, proc.stdout[-3000:]
+
+
+@only_main
+def test_building_a_policy_wraps_mains_card_function_once(tiny_smolvlm):
+    """compat.install_lerobot_patches, the one LeRobot name replaced: by SimVLAPolicy.__init__, idempotent."""
+    from lerobot.common import train_utils
+
+    SimVLAPolicy(make_config(tiny_smolvlm))
+    card = train_utils.generate_model_card
+    assert card._adds_simvla_section and not hasattr(card.__wrapped__, "__wrapped__")
+    compat.install_lerobot_patches()
+    assert train_utils.generate_model_card is card
 
 
 # --- training precision: dtype=bfloat16 trains in bf16 on both ------------------------------------------
@@ -307,6 +358,13 @@ def test_checkpoints_load_across_the_two_lerobots_with_the_same_actions(tiny_dat
 
 
 # --- the real lerobot-train on this LeRobot: bf16 default, save, resume, fine-tune -----------------------
+def without_lerobots_torchcodec_block(log: str) -> str:
+    """The log less what LeRobot logs where torchcodec is installed but its FFmpeg libraries are not (each
+    lerobot-train run, docs/lerobot_versions.md): torchcodec's load error, then LeRobot's fallback line."""
+    block = r"[^\n]*Could not load libtorchcodec.*?Falling back to 'pyav' as a default decoder\."
+    return re.sub(block, "", log, flags=re.S)
+
+
 def test_lerobot_train_defaults_to_bf16_then_resumes_and_fine_tunes(tiny_dataset, tiny_smolvlm, tmp_path):
     flags = [f for f in tiny_policy_flags(tiny_smolvlm) if not f.startswith("--policy.dtype")]  # the default
     common = ["--dataset.repo_id=local/tiny", f"--dataset.root={tiny_dataset}", "--num_workers=0"]
@@ -324,7 +382,8 @@ def test_lerobot_train_defaults_to_bf16_then_resumes_and_fine_tunes(tiny_dataset
     log = proc.stdout + proc.stderr
     if ON_MAIN:  # no accelerate autocast: the policy's own
         assert "'mixed_precision': 'no'" in log and "loss under bf16 autocast" in log, log[-3000:]
-    assert "Traceback" not in log and "Likely causes" not in log  # the torchcodec block is one line now
+    rest = without_lerobots_torchcodec_block(log)
+    assert "Traceback" not in rest and "Likely causes" not in rest, rest[-3000:]
     resumed = run_cli(
         "lerobot-train",
         f"--config_path={out / 'checkpoints/last/pretrained_model/train_config.json'}",

@@ -12,8 +12,8 @@ from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature
 
 from lerobot_policy_simvla import SimVLAConfig, SimVLAPolicy, make_simvla_pre_post_processors
 from lerobot_policy_simvla.action_head import Block
-from lerobot_policy_simvla.inputs import InputPreparer, image_stats, views_to_pixels
 from lerobot_policy_simvla.modeling_simvla import head_from_config
+from lerobot_policy_simvla.vlm import image_stats, views_to_pixels
 
 # field: (paper default, source: §/Table of the paper, or "authors" where only their code says it)
 DEFAULTS = {
@@ -168,7 +168,7 @@ def test_euler_steps_receding_horizon_and_inputs_built_from_the_defaults(tiny_sm
     assert dropouts == {0.1} and policy.model.head.blocks[0].attn.dropout == 0.1
     assert all(p.requires_grad for p in policy.model.vlm.parameters())  # not frozen
     assert policy.sample_actions == policy.model.sample_actions  # not compiled
-    assert policy.model.inference_velocity == policy.model.velocity  # no CUDA graph
+    assert policy.model.step_velocity == policy.model.head.velocity  # no CUDA graph
     assert not policy.model.head.gradient_checkpointing
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=False):
         policy.reset()
@@ -180,7 +180,6 @@ def test_euler_steps_receding_horizon_and_inputs_built_from_the_defaults(tiny_sm
 
 
 def test_images_are_resized_to_384_bilinear_and_imagenet_normalised(tiny_smolvlm):
-    from transformers import AutoTokenizer
 
     features = {
         "observation.images.image": PolicyFeature(FeatureType.VISUAL, (3, 256, 256)),
@@ -189,12 +188,8 @@ def test_images_are_resized_to_384_bilinear_and_imagenet_normalised(tiny_smolvlm
     config = SimVLAConfig(
         input_features=features, output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))}
     )
-    prepare = InputPreparer(config, AutoTokenizer.from_pretrained(tiny_smolvlm))
     image = torch.rand(1, 3, 256, 256, generator=torch.Generator().manual_seed(0))
-    inputs = prepare(
-        {"observation.images.image": image, "observation.state": torch.zeros(1, 8), "task": ["pick"]}
-    )
-    images = views_to_pixels(inputs.views, config, *image_stats(config))
+    images = views_to_pixels((image,), config, *image_stats(config))
     resized = torch.nn.functional.interpolate(image, size=(384, 384), mode="bilinear", antialias=True)
     mean = torch.tensor((0.485, 0.456, 0.406)).view(1, 3, 1, 1)
     std = torch.tensor((0.229, 0.224, 0.225)).view(1, 3, 1, 1)

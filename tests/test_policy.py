@@ -7,8 +7,8 @@ import torch
 from conftest import make_batch, make_config
 
 from lerobot_policy_simvla import SimVLAPolicy
-from lerobot_policy_simvla.inputs import image_stats, views_to_pixels
 from lerobot_policy_simvla.processor_simvla import make_simvla_pre_post_processors
+from lerobot_policy_simvla.vlm import image_stats, views_to_pixels
 
 
 @pytest.fixture
@@ -221,7 +221,7 @@ def test_text_padding_is_masked_in_a_bidirectional_vlm(tiny_florence2, mask_padd
     real tokens never see the pads, and the fix that matters is the head's key mask.)"""
     policy = SimVLAPolicy(make_config(tiny_florence2, mask_padding=mask_padding)).eval()
     inputs = policy.prepare_inputs(make_batch())
-    _, text_mask = policy.prepare_inputs._tokenize(make_batch()["task"], 2, "cpu")
+    _, text_mask = policy.instruction_tokens(make_batch()["task"], 2, "cpu")
     ids2 = inputs.input_ids.clone()
     ids2[~text_mask] = 5  # other pad ids
     images = views_to_pixels(inputs.views, policy.config, *image_stats(policy.config))
@@ -266,12 +266,13 @@ def test_invalid_views_are_masked_out(policy):
         inputs.text_mask,
     )
     view_mask = torch.tensor([[True, True], [True, False]])
-    z, z_mask = policy.model.vlm(images, view_mask, ids, mask)
+    z, token_mask = policy.model.vlm(images, view_mask, ids, mask)
     other = images.clone()
     other[1, 1] = torch.randn_like(other[1, 1])
     z2, _ = policy.model.vlm(other, view_mask, ids, mask)
-    assert torch.allclose(z[z_mask], z2[z_mask], atol=1e-5)
-    assert not z_mask[1, 16:32].any() and z_mask[0, 16:32].all()  # 16 tokens per 64 px view of the tiny VLM
+    assert torch.allclose(z[token_mask], z2[token_mask], atol=1e-5)
+    # 16 tokens per 64 px view of the tiny VLM
+    assert not token_mask[1, 16:32].any() and token_mask[0, 16:32].all()
 
 
 def test_authors_pixel_path_is_pils_two_step_resize(tiny_smolvlm):
@@ -280,7 +281,7 @@ def test_authors_pixel_path_is_pils_two_step_resize(tiny_smolvlm):
     import numpy as np
     from PIL import Image
 
-    from lerobot_policy_simvla.inputs import authors_pixel_path
+    from lerobot_policy_simvla.vlm import authors_pixel_path
 
     g = torch.Generator().manual_seed(0)
     frames = torch.randint(0, 256, (2, 3, 256, 256), generator=g, dtype=torch.uint8)

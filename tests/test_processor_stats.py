@@ -15,7 +15,7 @@ import sys
 
 import pytest
 import torch
-from conftest import make_config
+from conftest import make_config, run_cli
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot.processor import (
     NormalizerProcessorStep,
@@ -24,11 +24,9 @@ from lerobot.processor import (
 )
 from safetensors.torch import load_file, save_file
 
-from lerobot_policy_simvla.processor_simvla import (
-    FIX_SAVED_STATS,
-    check_saved_processors,
-    make_simvla_pre_post_processors,
-)
+from lerobot_policy_simvla import SimVLAPolicy
+from lerobot_policy_simvla.checks import FIX_CONSTANT_STATE, FIX_SAVED_STATS
+from lerobot_policy_simvla.processor_simvla import check_saved_processors, make_simvla_pre_post_processors
 
 PRE, POST = "policy_preprocessor.json", "policy_postprocessor.json"
 EPS = 1e-3  # not LeRobot's default, so a step that lost it would show
@@ -124,6 +122,73 @@ def test_a_resume_with_lerobot_trains_overrides_refuses_broken_saved_stats(confi
     overrides = {key: {"features": features, "norm_map": config.normalization_mapping}}
     with pytest.raises(ValueError, match=message):
         PolicyProcessorPipeline.from_pretrained(path, config_filename=file, overrides=overrides)
+
+
+# --- the reason first: the file, the feature and the fix within the first 300 characters ------------------
+REASONS = {  # case: the feature and the fix its message names
+    "zero state std": ("'observation.state'", FIX_CONSTANT_STATE),
+    "NaN action stats": ("'action'", FIX_SAVED_STATS),
+    "missing state stats": ("'observation.state'", FIX_SAVED_STATS),
+    "missing action stats": ("'action'", FIX_SAVED_STATS),
+    "1-element mean": ("'action'", FIX_SAVED_STATS),
+    "wrong dimension": ("'action'", FIX_SAVED_STATS),
+}
+
+
+def assert_reason_first(message: str, file: str, feature: str, fix: str) -> None:
+    head = message[:300]
+    assert file in head and feature in head and fix in head, f"{len(message)} characters: {message[:600]}"
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tiny_smolvlm, tmp_path_factory):
+    """A policy checkpoint with the checked processors, as lerobot-train saves it."""
+    config = make_config(tiny_smolvlm)
+    path = tmp_path_factory.mktemp("ckpt") / "pretrained_model"
+    SimVLAPolicy(config).save_pretrained(path)
+    return _save(make_simvla_pre_post_processors(config, STATS), path)
+
+
+@pytest.mark.parametrize("case", REASONS)
+def test_loading_the_policy_refuses_broken_saved_stats_reason_first(checkpoint, tmp_path, case):
+    """SimVLAPolicy.from_pretrained checks the saved stats before LeRobot's loader builds the steps, and
+    lerobot-eval, lerobot-rollout, the policy server and a resume load the policy before the processors:
+    their error is this one, not LeRobot's wrapper around it."""
+    path, file, message = _broken(checkpoint, tmp_path, case)
+    with pytest.raises(ValueError, match=message) as err:
+        SimVLAPolicy.from_pretrained(path)
+    assert_reason_first(str(err.value), file, *REASONS[case])
+
+
+def test_lerobot_eval_of_broken_saved_stats_ends_with_the_reason(checkpoint, tiny_dataset, tmp_path):
+    path, file, _ = _broken(checkpoint, tmp_path, "zero state std")
+    flags = ["--env.type=dataset_replay", "--env.repo_id=local/tiny", f"--env.root={tiny_dataset}"]
+    flags += ["--env.episodes=[1]", "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu"]
+    proc = run_cli(
+        "lerobot-eval", f"--policy.path={path}", *flags, f"--output_dir={tmp_path / 'eval'}", check=False
+    )
+    assert proc.returncode != 0
+    last = proc.stderr.strip().splitlines()[-1]  # what a user reads: the raised error's line
+    assert last.startswith(f"ValueError: {file}: stats for 'observation.state'"), last[:600]
+    assert_reason_first(last, file, *REASONS["zero state std"])
+
+
+@pytest.mark.parametrize("case", REASONS)
+def test_lerobots_own_loaders_chain_the_reason_after_the_steps_config(config, saved, tmp_path, case):
+    """`make_pre_post_processors(cfg, pretrained_path=...)` and `PolicyProcessorPipeline.from_pretrained`
+    called directly run no code of the plugin's before the step's constructor, and LeRobot re-raises any
+    error of a constructor as a ValueError that starts with the step's whole saved config
+    (`DataProcessorPipeline._instantiate_step`): the reason ends that message and is its `__cause__`."""
+    path, file, _ = _broken(saved, tmp_path, case)
+    for load in (
+        lambda: make_pre_post_processors(config, pretrained_path=str(path)),
+        lambda: PolicyProcessorPipeline.from_pretrained(path, config_filename=file),
+    ):
+        with pytest.raises(ValueError) as err:
+            load()
+        reason = str(err.value.__cause__)
+        assert str(err.value).endswith(reason)
+        assert_reason_first(reason, file, *REASONS[case])
 
 
 def test_loading_imports_the_checked_steps_without_the_plugin_imported_first(saved, tmp_path):

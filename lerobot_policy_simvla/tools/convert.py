@@ -15,7 +15,8 @@ import torch
 from lerobot.configs import FeatureType, PolicyFeature
 from safetensors.torch import load_file
 
-from ..checkpoint import check_weight_names, resolve_checkpoint_dir
+from ..checkpoint import resolve_checkpoint_dir
+from ..checks import check_weight_names
 from ..configuration_simvla import SimVLAConfig
 from ..modeling_simvla import SimVLAPolicy
 from ..processor_simvla import make_simvla_pre_post_processors

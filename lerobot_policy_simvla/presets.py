@@ -1,15 +1,28 @@
 """The paper's training recipes as lerobot-train config files, shipped inside the package.
 
-`simvla-preset libero` prints the installed path of `simvla_libero.json`, so a pip install (no clone) runs
+`simvla-preset libero` prints the path of `simvla_libero.json`, so a pip install (no clone) runs
     lerobot-train --config_path=$(simvla-preset libero) [--flag=override ...]
-`simvla-preset` alone lists the presets. README.md in this folder cites the paper row of each.
+`simvla-preset` alone lists the presets. They are configs/ at the top of the repository; its README.md cites
+the paper row of each.
 """
 
 import argparse
 import sys
 from pathlib import Path
 
-PRESETS_DIR = Path(__file__).parent
+
+def _presets_dir() -> Path:
+    """The one folder of preset files: the repository's configs/. The wheel ships it inside the package, as
+    the data package lerobot_policy_simvla.configs (pyproject.toml's package-dir). A clone, or an editable
+    install of one, has no such folder in the package, and setuptools' editable finder cannot import a folder
+    without an __init__.py (importlib.resources.files raises ModuleNotFoundError there), so the files are read
+    where they are: configs/ beside the package folder."""
+    package = Path(__file__).parent
+    installed = package / "configs"
+    return installed if installed.is_dir() else package.parent / "configs"
+
+
+PRESETS_DIR = _presets_dir()
 
 
 def names() -> list[str]:
@@ -17,7 +30,7 @@ def names() -> list[str]:
 
 
 def preset_path(name: str) -> Path:
-    """The packaged file of preset `name` ('libero' or 'simvla_libero' or 'simvla_libero.json')."""
+    """The file of preset `name` ('libero' or 'simvla_libero' or 'simvla_libero.json')."""
     stem = name.removesuffix(".json").removeprefix("simvla_")
     path = PRESETS_DIR / f"simvla_{stem}.json"
     if not path.is_file():

@@ -1,0 +1,489 @@
+"""Every check of what a user gives SimVLA, in one place; each failure names the problem and the fix
+(docs/reliability.md lists them all, with their messages).
+
+Entry points:
+  check_config        every field, when a config is built
+  check_features      the dataset's or env's features, when a policy is built
+  check_batch         a batch's structure, once per layout; check_values, its values, every batch
+  check_same_model    what a loaded checkpoint's config may not change
+  check_stats         normalisation stats, wherever processors are built (processor_simvla runs it on a
+                      checkpoint's files before LeRobot's loader does: check_saved_processors)
+  check_weight_names  a checkpoint's weights against the model (checkpoint.load_weights)
+
+What a batch *is* (its keys, shapes, dtypes and device, `batch_layout`) is checked on the host once per
+layout (`check_batch`): an episode sends the same layout every chunk. What its values are (NaN, the pixel
+range) is computed on the device and read back once per batch (`check_values`), so a GPU stalls once per
+chunk, not once per check. An instruction is checked when it is first tokenised (`check_tasks`,
+`instruction_text`).
+"""
+
+import logging
+import math
+
+import torch
+from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature
+from lerobot.policies.rtc.configuration_rtc import RTCConfig
+from torch import Tensor
+
+logger = logging.getLogger(__name__)
+PIXEL_TOLERANCE = 1e-3  # resampling may overshoot [0, 1] by rounding; 0-255 pixels are far outside
+CONDITIONING_MODES = ("concat", "cross_attention", "adaln")  # T6 "Condition injection"
+
+# --- the config ------------------------------------------------------------------------------------------
+# Integer fields: (lowest value, what is accepted); in OPTIONAL, None is accepted too.
+INTS = {
+    "chunk_size": (1, "an int ≥ 1"),
+    "n_action_steps": (1, "an int ≥ 1 (and ≤ chunk_size)"),
+    "empty_cameras": (0, "an int ≥ 0"),
+    "task_segment": (-math.inf, "None or an int index into task.split('@')"),
+    "image_size": (1, "an int ≥ 1 (a multiple of the backbone's patch grid)"),
+    "authors_resize_via": (1, "None or an int ≥ 1 (the intermediate size, e.g. 224)"),
+    "tokenizer_max_length": (1, "an int ≥ 1"),
+    "head_hidden_size": (1, "an int ≥ 1, or None for the preset's"),
+    "head_depth": (1, "an int ≥ 1, or None for the preset's"),
+    "head_num_heads": (1, "an int ≥ 1, or None for the preset's"),
+    "head_max_len": (2, "an int > chunk_size"),
+    "num_inference_steps": (1, "an int ≥ 1"),
+    "noise_seed": (0, "None or an int ≥ 0"),
+    "action_target_offset": (0, "an int ≥ 0 (targets a[t + offset …]; negative would be the past)"),
+    "scheduler_warmup_steps": (0, "an int ≥ 0"),
+    "scheduler_decay_steps": (1, "an int ≥ 1"),
+    "vlm_freeze_steps": (0, "an int ≥ 0"),
+    "train_seed": (0, "None or an int ≥ 0"),
+}
+# Real fields: (lowest value, whether it is excluded, the bound it stays under, what is accepted).
+REALS = {
+    "normalization_eps": (0.0, True, math.inf, "a finite float > 0"),
+    "head_mlp_ratio": (0.0, True, math.inf, "a float > 0"),
+    "head_dropout": (0.0, False, 1.0, "a float in [0, 1)"),
+    "time_beta_alpha": (0.0, True, math.inf, "a float > 0 (flow time t ~ Beta(alpha, 1))"),
+    "time_min": (0.0, False, 1.0, "a float in [0, 1)"),
+    "optimizer_lr": (0.0, True, math.inf, "a float > 0"),
+    "vlm_lr_multiplier": (0.0, False, math.inf, "a float ≥ 0"),
+    "optimizer_eps": (0.0, True, math.inf, "a float > 0"),
+    "optimizer_weight_decay": (0.0, False, math.inf, "a float ≥ 0"),
+    "optimizer_grad_clip_norm": (0.0, True, math.inf, "a float > 0"),
+    "scheduler_decay_lr": (0.0, False, math.inf, "a float ≥ 0"),
+}
+CHOICES = {
+    "resize_interpolation": (("bilinear", "bicubic"), "'bilinear' or 'bicubic'"),
+    "conditioning": (CONDITIONING_MODES, f"one of {CONDITIONING_MODES}"),
+    "scheduler": (("none", "cosine"), "'none' or 'cosine'"),
+    "dtype": (("bfloat16", "float16", "float32"), "'bfloat16', 'float16' or 'float32'"),
+}
+OPTIONAL = {"task_segment", "authors_resize_via", "noise_seed", "train_seed"}
+
+
+def is_int(v, lo) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and lo <= v
+
+
+def is_real(v, lo: float, lo_open: bool = False, hi: float = math.inf) -> bool:
+    """A finite real number ≥ lo (> lo if lo_open) and < hi."""
+    if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v):
+        return False
+    return (lo < v if lo_open else lo <= v) and v < hi
+
+
+def are_reals(v, n: int, lo: float, lo_open: bool = False, hi: float = math.inf) -> bool:
+    return isinstance(v, list | tuple) and len(v) == n and all(is_real(x, lo, lo_open, hi) for x in v)
+
+
+def check_one_of(name: str, value, choices) -> None:
+    if value not in choices:
+        raise ValueError(f"{name}={value!r} is invalid: expected one of {choices}")
+
+
+def check_config(c) -> None:
+    """Every field of a SimVLAConfig at construction, so a bad flag fails before any model is built: the
+    message names the field, the bad value and what is accepted."""
+
+    def invalid(name, expected):
+        return ValueError(f"{name}={getattr(c, name)!r} is invalid: expected {expected}")
+
+    for name, (lo, expected) in INTS.items():
+        value = getattr(c, name)
+        if not (value is None and name in OPTIONAL) and not is_int(value, lo):
+            raise invalid(name, expected)
+    for name, (lo, lo_open, hi, expected) in REALS.items():
+        if not is_real(getattr(c, name), lo, lo_open, hi):
+            raise invalid(name, expected)
+    for name, (choices, expected) in CHOICES.items():
+        if getattr(c, name) not in choices:
+            raise invalid(name, expected)
+    keys = c.camera_keys
+    if keys is not None and not (
+        isinstance(keys, list | tuple) and keys and len(set(keys)) == len(keys)
+        and all(isinstance(k, str) and k for k in keys)
+    ):  # fmt: skip
+        raise invalid("camera_keys", "None or a non-empty list of distinct camera keys")
+    if not isinstance(c.state_key, str) or not c.state_key:
+        raise invalid("state_key", "a feature key, e.g. 'observation.state'")
+    layout = c.action_layout
+    if layout is not None and not all(
+        isinstance(kd, list | tuple) and len(kd) == 2 and isinstance(kd[0], str) and is_int(kd[1], 1)
+        for kd in layout
+    ):
+        raise invalid("action_layout", "None or [[key, dim ≥ 1], ...]")
+    if c.default_task is not None and not (isinstance(c.default_task, str) and c.default_task.strip()):
+        raise invalid("default_task", "None or a non-empty instruction")
+    if not isinstance(c.vlm_model_name, str) or not c.vlm_model_name:
+        raise invalid("vlm_model_name", "a hub id or a local directory")
+    if not are_reals(c.image_mean, 3, -math.inf):
+        raise invalid("image_mean", "3 finite floats")
+    if not are_reals(c.image_std, 3, 0.0, lo_open=True):
+        raise invalid("image_std", "3 finite floats > 0")
+    if not is_int(c.head_time_dim, 2) or c.head_time_dim % 2:
+        raise invalid("head_time_dim", "an even int ≥ 2 (cos and sin halves)")
+    if not are_reals(c.optimizer_betas, 2, 0.0, hi=1.0):
+        raise invalid("optimizer_betas", "two floats in [0, 1)")
+    if c.rtc_config is not None and not isinstance(c.rtc_config, RTCConfig):
+        raise invalid("rtc_config", "None or an RTCConfig")
+    if c.n_obs_steps != 1:
+        raise ValueError(
+            f"n_obs_steps={c.n_obs_steps} is invalid: SimVLA conditions on one observation "
+            "o_t (§3.1), so it must be 1"
+        )
+    if c.n_action_steps > c.chunk_size:
+        raise ValueError(f"n_action_steps={c.n_action_steps} is invalid: at most chunk_size={c.chunk_size}")
+    if c.head_hidden_size % c.head_num_heads:
+        raise ValueError(
+            f"head_hidden_size={c.head_hidden_size} is invalid: not divisible by head_num_heads="
+            f"{c.head_num_heads}; set --policy.head_hidden_size / --policy.head_num_heads so it is"
+        )
+    if c.head_max_len <= c.chunk_size:
+        raise ValueError(
+            f"head_max_len={c.head_max_len} is invalid: the head's sequence holds chunk_size="
+            f"{c.chunk_size} action tokens plus the VLM tokens, so it must exceed chunk_size"
+        )
+    if not c.context_attends_actions and c.conditioning != "concat":
+        raise ValueError(
+            "context_attends_actions=False is invalid here: it only applies to conditioning='concat'"
+        )
+    missing = sorted({"VISUAL", "STATE", "ACTION"} - set(c.normalization_mapping))
+    if missing:
+        raise ValueError(
+            f"normalization_mapping={c.normalization_mapping} is invalid: it lacks {missing} "
+            "(give every feature type a mode; IDENTITY turns normalization off on purpose)"
+        )
+    if c.cuda_graph and c.compile_model:
+        raise ValueError(
+            "cuda_graph and compile_model are alternatives: pick one (torch.compile with "
+            "mode='reduce-overhead' would capture CUDA graphs itself)"
+        )
+    check_rtc(c)
+
+
+def check_rtc(c) -> None:
+    """Real-Time Chunking's settings fit the policy (also when lerobot-rollout sets them on a loaded one)."""
+    rtc = c.rtc_config
+    if c.rtc_enabled and rtc.execution_horizon > c.chunk_size:
+        raise ValueError(
+            f"RTC execution_horizon={rtc.execution_horizon} exceeds chunk_size={c.chunk_size}: the "
+            "previous chunk's leftover is cut to the horizon and must fit in one chunk; set "
+            f"--inference.rtc.execution_horizon={c.chunk_size} or less"
+        )
+    if c.cuda_graph and c.rtc_enabled:
+        raise ValueError(
+            "cuda_graph=True cannot run with Real-Time Chunking (the graphed Euler step has no RTC "
+            "guidance, and it is unverified without a GPU): leave --policy.cuda_graph off, or use "
+            "--inference.type=sync"
+        )
+
+
+def check_features(c) -> None:
+    """The input and output features (the dataset's or env's) give SimVLA what it needs; the message names
+    what is missing and how to fix it."""
+    visual = [k for k in c.image_features if k not in c.empty_camera_keys]
+    if not visual:
+        raise ValueError(
+            "SimVLA needs at least one camera (a VISUAL input feature); the dataset/env has none"
+        )
+    for cam in c.cameras:
+        if cam not in visual:
+            raise ValueError(
+                f"camera_keys lists {cam!r}, which is not a camera input feature; available: "
+                f"{visual}. Fix --policy.camera_keys or map names with --rename_map"
+            )
+    if c.state_key not in c.input_features:
+        states = [k for k, ft in c.input_features.items() if ft.type is FeatureType.STATE]
+        raise ValueError(
+            f"state feature {c.state_key!r} not found in input features (state features: {states}). "
+            "For datasets with several state/action keys (e.g. Galaxea) first run `simvla-merge-keys`, "
+            "or set --policy.state_key"
+        )
+    if "action" not in c.output_features:
+        raise ValueError(
+            f"SimVLA predicts the feature 'action'; output features are {list(c.output_features)}."
+            " Merge per-key actions with `simvla-merge-keys`"
+        )
+    if c.action_layout is not None and sum(d for _, d in c.action_layout) != c.action_dim:
+        raise ValueError(f"action_layout {c.action_layout} does not add up to the action dim {c.action_dim}")
+    for key in [c.state_key, "action"]:
+        ft = {**c.input_features, **c.output_features}[key]
+        if len(ft.shape) != 1:
+            raise ValueError(f"{key} must be a 1-D vector, got shape {ft.shape}")
+
+
+# --- a batch -------------------------------------------------------------------------------------------
+
+
+def batch_layout(batch: dict, targets: bool) -> tuple:
+    """The structure `check_batch` checks: a batch with the same layout passes it again."""
+    keys = [
+        (k, v.shape, v.dtype, v.device) if isinstance(v, Tensor) else (k, type(v)) for k, v in batch.items()
+    ]
+    return targets, tuple(keys)
+
+
+def check_batch(config, batch: dict, targets: bool) -> None:
+    """The batch's keys, types, shapes and device fit the policy: state (B, d_s), every camera known and
+    enough of them present, images (B, 3, H, W), and with `targets` the action chunk (B, H, d_a)."""
+    key = config.state_key
+    if key not in batch:
+        raise KeyError(f"batch has no {key!r}; keys: {sorted(batch)}")
+    state = float_tensor(key, batch[key])
+    if state.dim() != 2 or state.shape[1] != config.state_dim:
+        raise ValueError(
+            f"{key} has shape {tuple(state.shape)}, expected (B, {config.state_dim}) as in "
+            "the checkpoint's input features"
+        )
+    check_cameras(config, batch)
+    for key in [k for k in config.view_keys if k in batch]:
+        image = float_tensor(key, batch[key])
+        if image.dim() != 4 or image.shape[1] != 3:
+            raise ValueError(f"{key} must be a float (B, 3, H, W) image in [0, 1], got {tuple(image.shape)}")
+        if image.shape[0] != state.shape[0]:
+            raise ValueError(f"{key} has batch size {image.shape[0]}, state has {state.shape[0]}")
+    if targets:
+        check_targets(config, batch, state.shape[0])
+    if config.cuda_graph and state.device.type != "cuda":
+        raise ValueError(
+            f"cuda_graph=True needs the policy on a CUDA device, but the inputs are on {state.device}: "
+            "set --policy.device=cuda or leave --policy.cuda_graph off"
+        )
+
+
+def check_cameras(config, batch: dict) -> None:
+    """Every camera key of the batch is one the policy knows, and enough of its cameras are present."""
+    known = config.image_features  # every camera input feature, used by the policy or not
+    cameras_given = [k for k in batch if k.startswith("observation.image") and not k.endswith("_is_pad")]
+    unknown = sorted(k for k in cameras_given if k not in known)
+    if unknown:
+        raise KeyError(
+            f"unknown camera(s) {unknown}: this policy was trained with {sorted(known)}. Map names "
+            'with --rename_map=\'{"<env key>": "<policy key>"}\' or drop the extra camera'
+        )
+    cameras = config.cameras
+    absent = [c for c in cameras if c not in batch]
+    if len(absent) > config.empty_cameras or len(absent) == len(cameras):
+        given = sorted(k for k in batch if k.startswith("observation.image"))
+        allow = (
+            "at least one camera must be present"
+            if len(absent) == len(cameras)
+            else f"or train with --policy.empty_cameras={len(absent)} to let that many views be absent"
+        )
+        raise KeyError(
+            f"camera(s) {absent} expected by the policy are missing from the observation (cameras "
+            f'present: {given}). Map names with --rename_map=\'{{"<env key>": "{absent[0]}"}}\', {allow}'
+        )
+
+
+def check_targets(config, batch: dict, batch_size: int) -> None:
+    """The training target: the normalised action chunk (B, H, d_a) and its padding flags (B, H) or none."""
+    if "action" not in batch:
+        raise KeyError(f"batch has no 'action' (the training target); keys: {sorted(batch)}")
+    actions = float_tensor("action", batch["action"])
+    expected = (batch_size, config.chunk_size, config.action_dim)
+    if tuple(actions.shape) != expected:
+        raise ValueError(
+            f"batch['action'] has shape {tuple(actions.shape)}, expected {expected} = (batch size of the "
+            "observation, chunk_size, action dim of the checkpoint's features)"
+        )
+    is_pad = batch.get("action_is_pad")
+    if is_pad is not None and (not isinstance(is_pad, Tensor) or tuple(is_pad.shape) != expected[:2]):
+        shape = tuple(is_pad.shape) if isinstance(is_pad, Tensor) else type(is_pad).__name__
+        raise ValueError(
+            f"batch['action_is_pad'] has shape {shape}, expected {expected[:2]} = (batch, "
+            "chunk_size): one flag per action of the chunk, True past the episode end"
+        )
+
+
+def check_values(values: dict[str, Tensor], images: dict[str, Tensor]) -> None:
+    """No NaN or inf in any tensor, images in [0, 1]: one device-side result, read on the host once."""
+    checks = [~torch.isfinite(x).all() for x in [*values.values(), *images.values()]]
+    checks += [(x.amin() < -PIXEL_TOLERANCE) | (x.amax() > 1 + PIXEL_TOLERANCE) for x in images.values()]
+    if not torch.stack(checks).any():  # the one host sync
+        return
+    for name, x in {**values, **images}.items():  # something is wrong: find it (more syncs, but only now)
+        if not torch.isfinite(x).all():
+            raise ValueError(f"{name} contains NaN or inf; check the sensor data / dataset frames")
+    for name, img in images.items():
+        lo, hi = img.aminmax()
+        if lo < -PIXEL_TOLERANCE or hi > 1 + PIXEL_TOLERANCE:
+            raise ValueError(
+                f"{name} has values in [{lo:.3g}, {hi:.3g}], expected [0, 1]: divide 0-255 pixels by 255; "
+                "normalisation happens inside the policy (LeRobot's processors deliver [0, 1])"
+            )
+
+
+def check_noise(noise, shape: tuple[int, ...]) -> None:
+    if not isinstance(noise, Tensor) or tuple(noise.shape) != shape or not noise.is_floating_point():
+        got = f"{tuple(noise.shape)} {noise.dtype}" if isinstance(noise, Tensor) else type(noise).__name__
+        raise ValueError(
+            f"noise is {got}, expected a float tensor of shape {shape} = (batch, chunk_size, "
+            "action_dim): one standard-normal sample per action of the chunk"
+        )
+
+
+def check_tasks(config, tasks, batch_size: int) -> list[str]:
+    """One instruction string per sample (a single string is every sample's; none is default_task's)."""
+    if tasks is None and config.default_task:
+        tasks = config.default_task
+    if tasks is None:
+        raise KeyError(
+            "batch has no 'task' (the instruction); LeRobot datasets and envs provide it, or set "
+            "--policy.default_task"
+        )
+    if isinstance(tasks, str):
+        tasks = [tasks] * batch_size
+    if len(tasks) != batch_size:
+        raise ValueError(f"got {len(tasks)} task strings for a batch of {batch_size}")
+    not_text = next((i for i, t in enumerate(tasks) if not isinstance(t, str)), None)
+    if not_text is not None:
+        raise ValueError(
+            f"task[{not_text}] is {tasks[not_text]!r}, not a string: every sample needs its instruction "
+            "(for samples that have none, pass --policy.default_task's text in their place)"
+        )
+    return list(tasks)
+
+
+def instruction_text(config, task: str) -> str:
+    """The text of a task string the VLM reads: its `task_segment` ('@'-separated), else default_task."""
+    segments = task.split("@")
+    if config.task_segment is not None and not -len(segments) <= config.task_segment < len(segments):
+        raise ValueError(
+            f"task_segment={config.task_segment} is out of range for task {task!r}, which has "
+            f"{len(segments)} '@'-separated segment(s): use e.g. -1 for the last"
+        )
+    text = task if config.task_segment is None else segments[config.task_segment]
+    if not text.strip() and config.default_task:
+        text = config.default_task
+    if not text.strip():
+        raise ValueError(
+            f"empty instruction (task={task!r}); SimVLA is language-conditioned: give the "
+            "dataset/env an instruction or set --policy.default_task"
+        )
+    return text
+
+
+def float_tensor(name: str, x) -> Tensor:
+    """A float tensor (the model casts it to float32); else an error. Its values: `check_values`."""
+    if not isinstance(x, Tensor):
+        raise ValueError(
+            f"{name} is a {type(x).__name__}, not a torch.Tensor: send observations through the policy's "
+            "preprocessor (lerobot.policies.factory.make_pre_post_processors): it converts and batches them"
+        )
+    if not x.is_floating_point():
+        how = (
+            "images as float (B, 3, H, W) in [0, 1]; from uint8 (B, H, W, 3) frames that is "
+            "frames.permute(0, 3, 1, 2).float() / 255 (LeRobot's datasets and env observation processing "
+            "do it; the saved preprocessor does not)"
+            if x.dtype == torch.uint8
+            else "convert it to float32"
+        )
+        raise ValueError(f"{name} has dtype {x.dtype}; SimVLA takes float tensors: {how}")
+    return x
+
+
+# --- a checkpoint's files -------------------------------------------------------------------------------
+def check_same_model(config, saved, fine_tune: bool) -> None:
+    """What a loaded checkpoint cannot change: its backbone (its weights are in the checkpoint) and, except
+    in a fine-tune, its chunk_size (the context's position embeddings follow the H action positions)."""
+    if config.vlm_model_name != saved.vlm_model_name:
+        raise ValueError(
+            f"vlm_model_name={config.vlm_model_name!r}, but this checkpoint's VLM is "
+            f"{saved.vlm_model_name!r} (its weights are in the checkpoint): drop --policy.vlm_model_name, or "
+            "train another backbone from scratch with --policy.type=simvla"
+        )
+    if not fine_tune and config.chunk_size != saved.chunk_size:
+        raise ValueError(
+            f"chunk_size={config.chunk_size}, but this checkpoint was trained with {saved.chunk_size}: its "
+            "position embeddings fit that horizon. Change --policy.n_action_steps instead, or fine-tune "
+            "with lerobot-train --policy.path=<checkpoint> --policy.chunk_size=N"
+        )
+
+
+FIX_SAVED_STATS = "re-save the processors from the dataset's stats"
+FIX_DATASET_STATS = "recompute the dataset stats"
+FIX_CONSTANT_STATE = "drop those dims from the state, or use IDENTITY"
+REQUIRED_STATS = {
+    NormalizationMode.MEAN_STD: ("mean", "std"),
+    NormalizationMode.MIN_MAX: ("min", "max"),
+    NormalizationMode.QUANTILES: ("q01", "q99"),
+    NormalizationMode.QUANTILE10: ("q10", "q90"),
+}
+
+
+def check_stats(
+    features: dict[str, PolicyFeature], norm_map: dict, stats: dict | None, source: str = ""
+) -> None:
+    """Every feature with a non-identity normalization needs finite stats of the feature's shape; a negative
+    spread is corrupt, and a constant state dimension would blow up at eval (a constant action is fine).
+    `source` names where the stats came from (a saved processor file) in the messages. Each message says
+    the file, the feature and the fix first; a list of dims, which can be long, comes last."""
+    where = f"{source}: " if source else ""  # pragma: no mutate (message text)
+    fix = FIX_SAVED_STATS if source else FIX_DATASET_STATS  # pragma: no mutate (message text)
+    for key, ft in features.items():
+        mode = NormalizationMode(norm_map.get(ft.type.value, NormalizationMode.IDENTITY))
+        if mode is NormalizationMode.IDENTITY:
+            continue
+        names = REQUIRED_STATS[mode]
+        entry = (stats or {}).get(key)
+        if entry is None or any(n not in entry for n in names):
+            missing = f"{where}normalization stats {names} for {key!r} ({mode.value}) are missing"
+            identity = f"--policy.normalization_mapping to IDENTITY for {ft.type.value} on purpose"
+            if source:
+                raise ValueError(f"{missing}: {FIX_SAVED_STATS}, or set {identity}")
+            raise ValueError(
+                f"{missing}. Train from a LeRobot dataset (its meta/stats.json), load a checkpoint whose "
+                f"processors hold them, or set {identity}"
+            )
+        # in float32, as LeRobot's (un)normalizer holds them: a std of 1e39 is finite in float64 only
+        lo, hi = (torch.as_tensor(entry[n], dtype=torch.float32) for n in names)
+        if lo.shape != ft.shape or hi.shape != ft.shape:
+            raise ValueError(
+                f"{where}stats for {key!r} have shape {tuple(lo.shape)}, the feature has {ft.shape}: {fix}"
+            )
+        if not (torch.isfinite(lo).all() and torch.isfinite(hi).all()):
+            raise ValueError(f"{where}stats for {key!r} contain NaN or inf: {fix}")
+        spread = hi if mode is NormalizationMode.MEAN_STD else hi - lo
+        if (spread < 0).any():
+            kind = "std" if names[1] == "std" else "range"
+            raise ValueError(
+                f"{where}stats for {key!r} have a negative {kind}, so they are corrupt: {fix} (negative in "
+                f"dims {(spread < 0).nonzero().flatten().tolist()})"
+            )
+        constant = (spread == 0).nonzero().flatten().tolist()
+        if constant and ft.type is FeatureType.STATE:
+            raise ValueError(
+                f"{where}stats for {key!r} have zero spread: {FIX_CONSTANT_STATE} (any eval value off the "
+                f"training constant would be divided by ~eps; zero spread in dims {constant})"
+            )
+        if constant and not source:  # said once, of the dataset: each checked step re-checks a saved copy
+            # an action dim that never moved (e.g. a scripted expert's rotation): output as the constant
+            logger.warning("constant action dims %s of %r: the policy outputs that constant", constant, key)
+
+
+def check_weight_names(missing, unexpected, source: str, strict: bool = True) -> None:
+    """Missing or unexpected state-dict entries: an error (strict) or a warning."""
+    if missing or unexpected:
+        msg = (
+            f"{source}: {len(missing)} missing weights {sorted(missing)[:10]}, {len(unexpected)} unexpected "
+            f"weights {sorted(unexpected)[:10]}"
+        )
+        if strict:
+            raise ValueError(
+                msg + " — the checkpoint does not match this config (pass strict=False to load anyway)"
+            )
+        logger.warning(msg)

@@ -10,11 +10,13 @@ Stages, each cached in --out so that a run that stops resumes where it stopped:
    SmolVLM of the same tiny architecture and image size, its VLM trained) and ACT (LeRobot's `act`,
    no pretrained backbone) with the real `lerobot-train`, fp32, the same steps and batch size;
 3. evaluate each, and the untrained SimVLA as the floor, with the real `lerobot-eval` on init states the
-   demos did not use: the same episodes for every policy; and the second run, SimVLA with one small-data
-   setting changed each (`VARIANTS`), trained and evaluated the same way;
+   demos did not use: the same episodes for every policy; and the variants (`VARIANTS`): SimVLA with one
+   small-data setting changed each, and SmolVLA with about SimVLA's trainable parameters, trained and
+   evaluated the same way (`--rows` picks the rows);
 4. time one training step and one chunk of each policy, alone on the machine;
 5. the table (success per task and overall with 95 % Wilson intervals, final loss, times, trainable
-   parameters), printed and written to results.json, computed from the stages' outputs.
+   parameters), printed and written to results.json with every training's loss curve, computed from the
+   stages' outputs, and its picture, results.png (figures.py).
 """
 
 from __future__ import annotations
@@ -47,10 +49,16 @@ FLOOR = "SimVLA untrained"
 # The second run: SimVLA with one setting changed each, for what a small dataset and a random-init VLM need.
 VLM_LR = "SimVLA VLM-LR-1.0"  # the VLM at the head's LR: T6's 0.1 x assumes a pretrained VLM
 REPLAN = "SimVLA replan-1"  # SimVLA's own checkpoint, re-planning after every action instead of every 5
-TRAIN_FLAGS = {VLM_LR: ["--policy.vlm_lr_multiplier=1.0"]}  # trained anew with these lerobot-train flags
+# SmolVLA with about SimVLA's trainable parameters (3.05 M against 3.45 M): its expert is 0.75 x the VLM's
+# width by default, 48 wide on the tiny VLM (0.19 M in all); 6 x makes it 384 wide on the same VLM.
+WIDE = "SmolVLA expert-x6"
+# rows trained anew: the policy whose flags they start from, and the lerobot-train flags they add
+TRAIN_FLAGS = {VLM_LR: ("SimVLA", ["--policy.vlm_lr_multiplier=1.0"])}
+TRAIN_FLAGS[WIDE] = ("SmolVLA", ["--policy.expert_width_multiplier=6"])
 EVAL_FLAGS = {REPLAN: ["--policy.n_action_steps=1"]}  # SimVLA's checkpoint, with these lerobot-eval flags
 VARIANTS = (*TRAIN_FLAGS, *EVAL_FLAGS)
 TRAINED = (*POLICIES, *TRAIN_FLAGS)
+ROWS = (*POLICIES, FLOOR, *VARIANTS)
 # episode_length: lerobot-eval's step budget (LeRobot's libero_spatial default: 280); record_steps: the
 # scripted expert's per attempt (its demos take 80-150 steps)
 DEFAULT = dict(
@@ -78,8 +86,11 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
 
 def train_flags(policy: str, vlm: Path, smolvla_vlm: Path, image: int) -> list[str]:
     """Each policy's own configuration; only the data, steps, batch, image size and precision are shared."""
-    if policy == "SimVLA" or policy in TRAIN_FLAGS:
-        return [*small_simvla_flags(str(vlm)), "--policy.dtype=float32", *TRAIN_FLAGS.get(policy, [])]
+    if policy in TRAIN_FLAGS:
+        base, extra = TRAIN_FLAGS[policy]
+        return [*train_flags(base, vlm, smolvla_vlm, image), *extra]
+    if policy == "SimVLA":
+        return [*small_simvla_flags(str(vlm)), "--policy.dtype=float32"]
     if policy == "SmolVLA":
         return [
             "--policy.type=smolvla",
@@ -115,12 +126,15 @@ def layout_identifies_task(dataset: Path) -> dict:
     return {"first_frame_1nn_accuracy": sum(hits) / len(hits), "demos": len(hits)}
 
 
-def last_loss(train_log: Path) -> float:
-    """The loss of lerobot-train's last logged step (the mean over its last log interval)."""
-    losses = re.findall(r"\bloss:([0-9.]+)", train_log.read_text())  # not l1_loss, kld_loss
+def loss_curve(train_log: Path) -> list[tuple[int, float]]:
+    """(step, loss) of every step lerobot-train logged: the mean over each log interval. The steps are counted
+    from the log frequency, since the log rounds them ("step:1K")."""
+    text = train_log.read_text()
+    losses = re.findall(r"\bloss:([0-9.]+)", text)  # not l1_loss, kld_loss
     if not losses:
         raise RuntimeError(f"{train_log} logs no loss: did lerobot-train run?")
-    return float(losses[-1])
+    every = int(re.search(r"--log_freq=(\d+)", text).group(1))  # the command line heads the log
+    return [((i + 1) * every, float(loss)) for i, loss in enumerate(losses)]
 
 
 def time_policy(checkpoint: Path, dataset: Path, batch_size: int, repeats: int) -> dict:
@@ -224,25 +238,12 @@ def successes(eval_info: Path) -> dict[str, tuple[int, int]]:
     }
 
 
-def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", type=Path, default=Path("outputs/learning"))
-    p.add_argument("--quick", action="store_true", help="every stage at toy size (a smoke test)")
-    for key, value in DEFAULT.items():
-        p.add_argument(f"--{key.replace('_', '-')}", type=type(value), default=None, help=f"default {value}")
-    p.add_argument("--jobs", type=int, default=2, help="trainings and evaluations side by side (2 cores)")
-    p.add_argument("--timing-repeats", type=int, default=10)
-    args = p.parse_args(argv)
-    size = {
-        k: getattr(args, k) if getattr(args, k) is not None else v
-        for k, v in (QUICK if args.quick else DEFAULT).items()
-    }
-    tasks = [int(t) for t in size["tasks"].split(",")]
-
+def open_run(out: Path, size: dict) -> Path:
+    """The run's folder, set up for the offline CLIs; refuses a folder whose cached stages had other
+    settings, since their outputs would be mixed with this run's."""
     from lerobot_policy_simvla.dataset_tools.libero.offline import prepare_offline_libero
-    from lerobot_policy_simvla.tools.offline_vlm import build_tiny_smolvlm, build_tiny_smolvlm2
 
-    out = args.out.resolve()
+    out = out.resolve()
     out.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("WANDB_MODE", "disabled")
@@ -255,30 +256,131 @@ def main(argv=None) -> dict:
             "outputs would be mixed with this run's. Pass a new --out, or the same settings to resume it"
         )
     settings.write_text(json.dumps(size, indent=1))
+    return out
 
-    print(f"\n=== 1/5 record {size['demos']} scripted demos per task, {SUITE} tasks {tasks} ===", flush=True)
-    dataset, attempts_file = out / "dataset", out / "record_attempts.json"
+
+def record(
+    dataset: Path, attempts_file: Path, tasks: list[int], demos: int, first_init_state: int, size: dict
+) -> list[dict]:
+    """Scripted demos of `tasks` into `dataset`, from `first_init_state` on; returns every attempt of the
+    expert, cached in `attempts_file`."""
     if not attempts_file.exists():
         if dataset.exists():  # a recording that stopped half-way: LeRobotDataset.create needs a new folder
             shutil.rmtree(dataset)
         command = record_command(
-            dataset,
-            size["demos"],
-            tasks,
-            size["image"],
-            size["eval_episodes"],
-            attempts_file,
-            size["record_steps"],
+            dataset, demos, tasks, size["image"], first_init_state, attempts_file, size["record_steps"]
         )
-        run_cli(command, out / "record.log")
-    attempts = json.loads(attempts_file.read_text())
-    expert = {
+        run_cli(command, attempts_file.with_suffix(".log"))
+    return json.loads(attempts_file.read_text())
+
+
+def expert_success(attempts: list[dict], tasks: list[int]) -> dict[str, tuple[int, int]]:
+    return {
         str(t): (
             sum(a["success"] for a in attempts if a["task_id"] == t),
             sum(a["task_id"] == t for a in attempts),
         )
         for t in tasks
     }
+
+
+def lane_env(jobs: int) -> dict[str, str]:
+    """Lanes side by side get one core each (torch's threads and the software renderer's, llvmpipe)."""
+    return os.environ | ({"OMP_NUM_THREADS": "1", "LP_NUM_THREADS": "1"} if jobs > 1 else {})
+
+
+def train(run: Path, flags: list[str], dataset: Path, size: dict, log: Path, env: dict, steps: int) -> Path:
+    """lerobot-train into `run` (cached: a finished run's checkpoint is kept); returns the checkpoint."""
+    checkpoint = run / "checkpoints" / "last" / "pretrained_model"
+    if not checkpoint.exists():
+        if run.exists():  # a run that stopped: lerobot-train refuses an existing output dir without --resume
+            shutil.rmtree(run)
+        command = train_command([*flags, "--seed=1000"], REPO_ID, dataset, steps, size["batch_size"], run)
+        run_cli(command, log, prefix=f"[{run.name}] ", env=env)
+    return checkpoint
+
+
+def evaluate(
+    checkpoint: Path, tasks: list[int], size: dict, dest: Path, log: Path, env: dict, flags=()
+) -> Path:
+    """lerobot-eval into `dest` (cached by its eval_info.json), `size["eval_episodes"]` per task."""
+    if not (dest / "eval_info.json").exists():
+        command = eval_command(
+            checkpoint, tasks, size["image"], size["eval_episodes"], size["episode_length"], dest, flags
+        )
+        run_cli(command, log, prefix=f"[{dest.name}] ", env=env)
+    return dest / "eval_info.json"
+
+
+def run_in_lanes(steps: list[tuple[str, object, tuple[str, ...]]], jobs: int) -> None:
+    """Run (key, function, keys it waits for) steps in `jobs` lanes, in the list's order. A step that fails
+    still releases the steps after it, which then fail instead of waiting; the first failure is re-raised."""
+    done = {key: threading.Event() for key, _, _ in steps}
+
+    def run(step):
+        key, fn, after = step
+        try:
+            for k in after:
+                done[k].wait()
+            fn()
+        finally:
+            done[key].set()
+
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        list(pool.map(run, steps))  # list(): re-raises a failed step here
+
+
+def run_parser(doc: str, out: str, default: dict) -> argparse.ArgumentParser:
+    """The flags of a run: its folder, --quick, one flag per size setting, the lanes."""
+    p = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    p.add_argument("--out", type=Path, default=Path(out))
+    p.add_argument("--quick", action="store_true", help="every stage at toy size (a smoke test)")
+    for key, value in default.items():
+        p.add_argument(f"--{key.replace('_', '-')}", type=type(value), default=None, help=f"default {value}")
+    p.add_argument("--jobs", type=int, default=2, help="trainings and evaluations side by side (2 cores)")
+    return p
+
+
+def run_size(args, default: dict, quick: dict) -> dict:
+    """The size settings: --quick's or the defaults, each overridden by its flag."""
+    base = quick if args.quick else default
+    return {k: getattr(args, k) if getattr(args, k) is not None else v for k, v in base.items()}
+
+
+def save_results(out: Path, results: dict, table_of, title: str) -> dict:
+    """results.json, then the table and the picture (results.png) from what the file holds: lists, string
+    keys, as a reader of the JSON gets them."""
+    (out / "results.json").write_text(json.dumps(results, indent=1))
+    results = json.loads((out / "results.json").read_text())
+    print(table_of(results))
+    from figures import render  # imports this module
+
+    render(results, out / "results.png", title)
+    return results
+
+
+def main(argv=None) -> dict:
+    p = run_parser(__doc__, "outputs/learning", DEFAULT)
+    p.add_argument(
+        "--rows", default=",".join(ROWS), help=f"comma-separated rows to run, in the table's order; of {ROWS}"
+    )
+    p.add_argument("--timing-repeats", type=int, default=10)
+    args = p.parse_args(argv)
+    size = run_size(args, DEFAULT, QUICK)
+    tasks = [int(t) for t in size["tasks"].split(",")]
+    rows = args.rows.split(",")
+    if unknown := set(rows) - set(ROWS):
+        p.error(f"--rows: unknown {sorted(unknown)}; choose from {ROWS}")
+
+    from lerobot_policy_simvla.tools.offline_vlm import build_tiny_smolvlm, build_tiny_smolvlm2
+
+    out = open_run(args.out, size)
+    print(f"\n=== 1/5 record {size['demos']} scripted demos per task, {SUITE} tasks {tasks} ===", flush=True)
+    dataset = out / "dataset"
+    attempts = record(
+        dataset, out / "record_attempts.json", tasks, size["demos"], size["eval_episodes"], size
+    )
+    expert = expert_success(attempts, tasks)
     layout = layout_identifies_task(dataset)
 
     print(
@@ -290,78 +392,69 @@ def main(argv=None) -> dict:
     if not (smolvla_vlm / "config.json").exists():
         build_tiny_smolvlm(vlm)
         build_tiny_smolvlm2(smolvla_vlm)
-    # the table's rows, in this order, and the training run whose config (and, but for the floor, weights)
-    # each one evaluates
-    trainer = {name: name for name in POLICIES} | {FLOOR: "SimVLA"} | {name: name for name in TRAIN_FLAGS}
-    trainer |= dict.fromkeys(EVAL_FLAGS, "SimVLA")
+    # each row and the training run whose config (and, but for the floor, weights) it evaluates
+    trainer = {name: name for name in TRAINED} | {FLOOR: "SimVLA"} | dict.fromkeys(EVAL_FLAGS, "SimVLA")
+    trainer = {name: trainer[name] for name in rows}
     checkpoints = {
         name: out / "train" / folder(run) / "checkpoints" / "last" / "pretrained_model"
         for name, run in trainer.items()
     }
-    checkpoints[FLOOR] = out / "untrained" / "pretrained_model"
+    if FLOOR in rows:
+        checkpoints[FLOOR] = out / "untrained" / "pretrained_model"
     evals = {name: out / "eval" / folder(name) for name in checkpoints}
-    # Two lanes side by side, one core each (torch's threads and the software renderer's, llvmpipe); the
-    # times in the table come from stage 4, measured alone.
-    env = os.environ | ({"OMP_NUM_THREADS": "1", "LP_NUM_THREADS": "1"} if args.jobs > 1 else {})
+    env = lane_env(args.jobs)  # the times in the table come from stage 4, measured alone
 
-    def train(name: str) -> None:
-        run = out / "train" / folder(name)
-        if checkpoints[name].exists():
-            return
-        if run.exists():  # a run that stopped: lerobot-train refuses an existing output dir without --resume
-            shutil.rmtree(run)
-        flags = [*train_flags(name, vlm, smolvla_vlm, size["image"]), "--seed=1000"]
-        command = train_command(flags, REPO_ID, dataset, size["steps"], size["batch_size"], run)
-        run_cli(command, out / f"train_{folder(name)}.log", prefix=f"[{name}] ", env=env)
+    def train_row(name: str) -> None:
+        flags = train_flags(name, vlm, smolvla_vlm, size["image"])
+        train(
+            out / "train" / folder(name),
+            flags,
+            dataset,
+            size,
+            out / f"train_{folder(name)}.log",
+            env,
+            size["steps"],
+        )
 
-    def evaluate(name: str) -> None:
-        if not (evals[name] / "eval_info.json").exists():
-            command = eval_command(
-                checkpoints[name],
-                tasks,
-                size["image"],
-                size["eval_episodes"],
-                size["episode_length"],
-                evals[name],
-                EVAL_FLAGS.get(name, []),
-            )
-            run_cli(command, out / f"eval_{evals[name].name}.log", prefix=f"[{name}] ", env=env)
-
-    trained = {name: threading.Event() for name in TRAINED}
-
-    def job(step: tuple[str, str]) -> None:
-        what, name = step
-        if what == "train":
-            try:
-                train(name)
-            finally:
-                trained[name].set()  # also on failure: its evaluation then fails instead of waiting
-            return
-        trained[trainer[name]].wait()
+    def evaluate_row(name: str) -> None:
         if name == FLOOR and not (checkpoints[FLOOR] / "model.safetensors").exists():
             untrained_copy(
                 checkpoints["SimVLA"], checkpoints[FLOOR]
             )  # SimVLA's config and stats, fresh weights
-        evaluate(name)
+        log = out / f"eval_{evals[name].name}.log"
+        evaluate(checkpoints[name], tasks, size, evals[name], log, env, EVAL_FLAGS.get(name, []))
 
     # An order that keeps both lanes busy (ACT trains slowest here) and gives the baselines' results first.
-    plan = [("train", "SimVLA"), ("train", "SmolVLA"), ("eval", "SmolVLA"), ("train", "ACT")]
-    plan += [("eval", "SimVLA"), ("eval", "ACT"), ("eval", FLOOR)]
-    plan += [("train", VLM_LR), ("eval", REPLAN), ("eval", VLM_LR)]
-    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        list(pool.map(job, plan))  # list(): re-raises a failed stage here
+    order = [("train", "SimVLA"), ("train", "SmolVLA"), ("eval", "SmolVLA"), ("train", "ACT")]
+    order += [("eval", "SimVLA"), ("eval", "ACT"), ("train", WIDE), ("eval", FLOOR), ("eval", WIDE)]
+    order += [("train", VLM_LR), ("eval", REPLAN), ("eval", VLM_LR)]
+    needed = set(trainer.values())
+    run_in_lanes(
+        [(f"train {n}", lambda n=n: train_row(n), ()) for what, n in order if what == "train" and n in needed]
+        + [
+            (f"eval {n}", lambda n=n: evaluate_row(n), (f"train {trainer[n]}",))
+            for what, n in order
+            if what == "eval" and n in trainer
+        ],
+        args.jobs,
+    )
 
     print("\n=== 4/5 time one training step and one chunk of each policy ===", flush=True)
     timing_file = out / "timing.json"
     timing = json.loads(timing_file.read_text()) if timing_file.exists() else {}
-    for name in TRAINED:
+    for name in (n for n in TRAINED if n in needed):
         if name not in timing:
             load = wait_until_quiet(0 if args.quick else 900)
+            if load > 0.6 and not args.quick:
+                raise SystemExit(
+                    f"stage 4 times each policy alone, but the load average is {load:.2f} after 15 min: "
+                    "rerun the same command when nothing else runs (every other stage is cached)"
+                )
             timing[name] = time_policy(checkpoints[name], dataset, size["batch_size"], args.timing_repeats)
             timing[name]["load_average_at_start"] = load
             timing_file.write_text(json.dumps(timing, indent=1))
-    # the same checkpoint and chunk as SimVLA's, one chunk per executed action
-    timing[REPLAN] = timing["SimVLA"] | {"action_s": timing["SimVLA"]["chunk_s"], "n_action_steps": 1}
+    if REPLAN in rows:  # the same checkpoint and chunk as SimVLA's, one chunk per executed action
+        timing[REPLAN] = timing["SimVLA"] | {"action_s": timing["SimVLA"]["chunk_s"], "n_action_steps": 1}
 
     print("\n=== 5/5 the table ===", flush=True)
     results = {
@@ -374,17 +467,17 @@ def main(argv=None) -> dict:
     for name in checkpoints:
         per_task = successes(evals[name] / "eval_info.json")
         won, n = sum(s for s, _ in per_task.values()), sum(k for _, k in per_task.values())
+        curve = loss_curve(out / f"train_{folder(trainer[name])}.log") if name != FLOOR else None
         results["policies"][name] = {
             "per_task": per_task,
             "overall": won / n,
             "overall_ci95": wilson(won, n),
             "episodes": n,
-            "final_loss": last_loss(out / f"train_{folder(trainer[name])}.log") if name != FLOOR else None,
+            "final_loss": curve[-1][1] if curve else None,
+            "loss_curve": curve,
             "timing": timing.get(name),
         }
-    (out / "results.json").write_text(json.dumps(results, indent=1))
-    results = json.loads((out / "results.json").read_text())  # what the file holds: lists, string keys
-    print(table(results))
+    results = save_results(out, results, table, f"{size['steps']} steps at batch {size['batch_size']}")
     print(f"\nexpert success per task: {expert}; first-frame 1-NN task accuracy {layout}\nresults in {out}")
     return results
 

@@ -1,16 +1,19 @@
-"""`benchmarks/learning.py --quick`: every stage of the head-to-head (record, three lerobot-train runs, the
-lerobot-eval runs, the timing, the table) at toy size, through the real CLIs and the LIBERO simulator.
+"""`benchmarks/learning.py --quick` and `benchmarks/transfer.py --quick`: every stage of the head-to-head
+(record, the lerobot-train runs, the lerobot-eval runs, the timing, the table) and of the transfer run at toy
+size, through the real CLIs and the LIBERO simulator.
 
 A few minutes on 2 CPU cores. Needs the `libero` and `bench` extras (LeRobot's SmolVLA).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 
 import learning
 import pytest
+import transfer
 
 
 def test_wilson_interval_matches_the_closed_form():
@@ -22,14 +25,13 @@ def test_wilson_interval_matches_the_closed_form():
     assert lo < 3 / 40 < hi
 
 
-@pytest.fixture(scope="module")
-def quick_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("learning")
-    home = out / "home"
-    home.mkdir()
+@contextlib.contextmanager
+def offline_home(out):
+    """HOME, LIBERO's config and the HF caches inside `out`, offline."""
+    (out / "home").mkdir()
     with pytest.MonkeyPatch.context() as mp:
         for name, value in (
-            ("HOME", str(home)),
+            ("HOME", str(out / "home")),
             ("LIBERO_CONFIG_PATH", str(out / "libero_config")),
             ("HF_HOME", str(out / "hf_home")),
             ("HF_LEROBOT_HOME", str(out / "hf_lerobot")),
@@ -37,8 +39,14 @@ def quick_run(tmp_path_factory):
             ("WANDB_MODE", "disabled"),
         ):
             mp.setenv(name, value)
-        results = learning.main(["--quick", "--out", str(out / "run")])
-        yield out / "run", results
+        yield
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("learning")
+    with offline_home(out):
+        yield out / "run", learning.main(["--quick", "--out", str(out / "run")])
 
 
 def test_quick_run_produces_every_stage(quick_run):
@@ -69,6 +77,17 @@ def test_quick_run_produces_every_stage(quick_run):
     smolvla = out / "train" / "SmolVLA" / "checkpoints" / "last" / "pretrained_model" / "config.json"
     smolvla = json.loads(smolvla.read_text())
     assert smolvla["train_expert_only"] is False and smolvla["freeze_vision_encoder"] is False
+    # the capacity-matched SmolVLA: its own flags plus a wider expert, within 2x of SimVLA's trainable weights
+    wide = out / "train" / learning.folder(learning.WIDE) / "checkpoints" / "last" / "pretrained_model"
+    wide = json.loads((wide / "config.json").read_text())
+    assert wide["expert_width_multiplier"] == 6 and wide["train_expert_only"] is False
+    params = {n: results["policies"][n]["timing"]["trainable_params"] for n in ("SimVLA", learning.WIDE)}
+    assert params["SimVLA"] / 2 < params[learning.WIDE] < 2 * params["SimVLA"]
+    curve = results["policies"]["SimVLA"]["loss_curve"]
+    assert [step for step, _ in curve] == [2, 4] and curve[-1][1] == results["policies"]["SimVLA"][
+        "final_loss"
+    ]
+    assert (out / "results.png").stat().st_size > 0
 
 
 def test_the_table_is_computed_from_the_eval_results(quick_run):
@@ -97,3 +116,35 @@ def test_a_cached_run_with_other_settings_is_refused(quick_run):
     out, _ = quick_run
     with pytest.raises(SystemExit, match="other settings.*Pass a new --out"):
         learning.main(["--quick", "--out", str(out), "--steps", "5"])
+
+
+def test_quick_transfer_run(tmp_path):
+    """Pretrain, three fine-tune rows and four evaluations on the held-out task; the one-camera row goes
+    through the new-embodiment path, which logs what it adapted."""
+    with offline_home(tmp_path):
+        results = transfer.main(["--quick", "--out", str(tmp_path / "run")])
+    out, task = tmp_path / "run", results["settings"]["task"]
+    assert set(results["rows"]) == set(transfer.ROWS)
+    for name, folder in transfer.ROWS.items():
+        info = json.loads((out / "eval" / folder / "eval_info.json").read_text())
+        assert [t["task_id"] for t in info["per_task"]] == [task]  # the held-out task only
+        assert results["rows"][name]["episodes"] == results["settings"]["eval_episodes"]
+    held_out = json.loads((out / "record_held_out.json").read_text())
+    assert {a["task_id"] for a in held_out} == {task}
+    assert min(a["init_state"] for a in held_out) >= results["settings"]["eval_episodes"]  # unseen episodes
+    pretrained = out / "train" / "pretrain" / "checkpoints" / "last" / "pretrained_model"
+
+    def run(folder, name):
+        return json.loads(
+            (out / "train" / folder / "checkpoints" / "last" / "pretrained_model" / name).read_text()
+        )
+
+    for name in (transfer.PRETRAINED, transfer.ONE_CAMERA):  # fine-tuned from the pretraining checkpoint
+        assert run(transfer.ROWS[name], "train_config.json")["policy"]["pretrained_path"] == str(pretrained)
+    assert run("scratch", "train_config.json")["policy"]["pretrained_path"] is None
+    one_camera = run(transfer.ROWS[transfer.ONE_CAMERA], "config.json")["input_features"]
+    assert transfer.DROPPED not in one_camera and "observation.images.image" in one_camera
+    assert len(results["adapted"]) == 1 and "cameras 2 → 1" in results["adapted"][0]
+    assert all(r["loss_curve"] for n, r in results["rows"].items() if n != transfer.ZERO_SHOT)
+    assert (out / "results.png").stat().st_size > 0
+    assert json.loads((out / "results.json").read_text()) == results

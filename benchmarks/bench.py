@@ -12,8 +12,9 @@ large action head, LeRobot's SmolVLA on SmolVLM2-500M (its default) and X-VLA on
 (SmolVLA pads images to 512 px; SimVLA pads text to 50 tokens, X-VLA to 64).
 
 Measured in one run, on one machine:
-  * per-chunk latency of `predict_action_chunk` (median of N after a warm-up), rows interleaved
-    so that a busy neighbour slows every row alike; per executed action = chunk / n_action_steps;
+  * per-chunk latency of `predict_action_chunk` (median of N after a warm-up), each row and precision
+    in its own process, so that no row's time depends on which rows ran before it (run on a quiet
+    machine: the table prints the load average); per executed action = chunk / n_action_steps;
   * GFLOP per chunk: an analytic model for SimVLA (`simvla_flops`, flops.py) and, for every policy,
     torch's FLOP counter with the math SDPA kernel (so attention is counted; CPU's fused SDPA
     kernel is invisible to the counter); achieved GFLOP/s against a 2048^3 GEMM in the same run;
@@ -77,6 +78,11 @@ def main(argv=None):
     )
     parser.add_argument("--skip-train", action="store_true")
     parser.add_argument(
+        "--precisions",
+        default="fp32,bf16",
+        help="inference precisions to run (fp32 alone on a CPU without bf16 units, where bf16 takes hours)",
+    )
+    parser.add_argument(
         "--rows", default=None, help="comma-separated row labels to run (default: all; SmolVLA always runs)"
     )
     parser.add_argument(
@@ -122,6 +128,8 @@ def main(argv=None):
         parser.error("--device cuda: no CUDA device visible")
     if args.memory_options and args.skip_train:
         parser.error("--memory-options only trains: drop --skip-train")
+    if not set(args.precisions.split(",")) <= {"fp32", "bf16"} or "fp32" not in args.precisions.split(","):
+        parser.error("--precisions: fp32 or fp32,bf16 (the table's build facts come from the fp32 rows)")
     repeats = args.repeats or (1 if args.quick else 5)
     steps, warmup = args.train_steps or (1 if args.quick else 2), not args.quick
     labels = [lb for lb in [*SIMVLA_VARIANTS, *BASELINES] if lb not in CUDA_ONLY or args.device == "cuda"]
@@ -174,7 +182,8 @@ def main(argv=None):
             measured = {"rollout": {" ".join(k): v for k, v in results.items()}}
         else:
             gemm_n = 256 if args.tiny else 2048  # a bf16 2048³ GEMM takes minutes on a CPU without bf16 units
-            gemm_start = inference.gemm_gflops(args.device, gemm_n)
+            precisions = args.precisions.split(",")
+            gemm_start = inference.gemm_gflops(args.device, gemm_n, precisions)
             log(f"GEMM 2048³: {gemm_start}")
             train = training.run_training(jobs, args.device, assets, steps, warmup, args.mem_cap_gb, tmp, log)
             measured = {"train": {" ".join([k[0], k[1], *k[2]]): v for k, v in train.items()}}
@@ -182,8 +191,11 @@ def main(argv=None):
                 text = report.memory_report(train, info, args.device, steps, warmup)
             else:
                 profile = [lb for lb in args.profile.split(",") if lb]
-                rows = inference.run_inference(labels, args.device, assets, repeats, log, profile)
-                gemm = {"gemm_start": gemm_start, "gemm_end": inference.gemm_gflops(args.device, gemm_n)}
+                rows = inference.run_inference(
+                    labels, args.device, assets, repeats, log, profile, args.tiny, precisions
+                )
+                gemm_end = inference.gemm_gflops(args.device, gemm_n, precisions)
+                gemm = {"gemm_start": gemm_start, "gemm_end": gemm_end}
                 info["load_avg_end"] = os.getloadavg()
                 text = report.speed_report(
                     rows, train, gemm, labels, info, args.device, repeats, steps, warmup, not_trained

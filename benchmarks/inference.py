@@ -1,18 +1,21 @@
-"""Inference rows: per-chunk latency of `predict_action_chunk` (median of N after a warm-up, rows
-interleaved), the FLOP counter on the warm-up chunk, the 2048³ GEMM ceiling, torch.profiler's top ops."""
+"""Inference rows: per-chunk latency of `predict_action_chunk` (median of N after a warm-up, each row in its
+own process), the FLOP counter on the warm-up chunk, the 2048³ GEMM ceiling, torch.profiler's top ops."""
 
-import gc
+import json
 import statistics
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import common
 import torch
 from flops import counted_flops, simvla_flops
 
 
-def gemm_gflops(device: str, n: int = 2048) -> dict[str, dict[str, float]]:
+def gemm_gflops(device: str, n: int = 2048, precisions=("fp32", "bf16")) -> dict[str, dict[str, float]]:
     out, reps = {}, 50 if device.startswith("cuda") else 5
-    for name, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
+    for name, dtype in [(p, {"fp32": torch.float32, "bf16": torch.bfloat16}[p]) for p in precisions]:
         a, b = torch.randn(n, n, dtype=dtype, device=device), torch.randn(n, n, dtype=dtype, device=device)
         a @ b
         times = []
@@ -41,12 +44,26 @@ def top_ops(fn, n: int = 8) -> str:
     return "\n".join(lines)
 
 
-def run_inference(labels, device, assets, repeats, log, profile=()) -> dict:
-    """One row per label: build facts, FLOP (model and counted), fp32 then bf16 chunk times, profiles."""
+def run_inference(labels, device, assets, repeats, log, profile=(), tiny=False, precisions=("fp32", "bf16")):
+    """One row per label: build facts, FLOP (model and counted), fp32 then bf16 chunk times, profiles. Each
+    (row, precision) runs in a fresh process (`python inference.py SPEC`), so that no row's time depends on
+    which other rows ran before it in the same process (allocator state, cached kernels, threads)."""
     rows = {label: {} for label in labels}
-    for precision in ("fp32", "bf16"):  # each builds its own policies: SimVLA's bf16 is a build-time switch
-        _run_precision(precision, rows, device, assets, repeats, log, profile)
-        gc.collect()
+    for precision in precisions:  # each builds its own policy: SimVLA's bf16 is a build-time switch
+        for label in labels:
+            spec = dict(label=label, precision=precision, device=device, repeats=repeats, tiny=tiny)
+            spec |= dict(profile=label in profile, assets={k: str(v) for k, v in assets.items()})
+            proc = subprocess.run(
+                [sys.executable, __file__, json.dumps(spec)], capture_output=True, text=True
+            )
+            if proc.returncode:
+                raise RuntimeError(f"{label} {precision}: exit {proc.returncode}\n{proc.stderr[-2000:]}")
+            row = json.loads(proc.stdout.splitlines()[-1])
+            if profiled := row.pop("profile", None):
+                rows[label].setdefault("profile", {}).update(profiled)
+            rows[label] |= row
+            times = ", ".join(f"{t:.2f}s" for t in row[precision]["all_s"])
+            log(f"{label} {precision}: chunks {times}")
     return rows
 
 
@@ -56,62 +73,56 @@ def _chunk(policy, batch):
         return policy.predict_action_chunk(dict(batch))
 
 
-def _run_precision(precision, rows, device, assets, repeats, log, profile) -> None:
-    raw, policies = common.raw_observation(1), {}
-    simvla_vlm = None  # one VLM for every SimVLA row: random weights do not change the timings
-    for label, row in rows.items():
-        t = time.perf_counter()
-        policy, pre = common.build_policy(label, device, assets, bf16=precision == "bf16")
-        if label in common.SIMVLA_VARIANTS:
-            if simvla_vlm is None:
-                simvla_vlm = policy.model.vlm
-            policy.model.vlm = simvla_vlm
-            gc.collect()
-        policies[label] = (
-            policy,
-            pre({k: v.clone() if torch.is_tensor(v) else list(v) for k, v in raw.items()}),
-        )
-        build_s, cfg = time.perf_counter() - t, policy.config
-        if precision == "fp32":
-            row |= {
-                "params_total": common.n_params(policy),
-                "params_trainable": common.n_params(policy, trainable_only=True),
-                "chunk_size": cfg.chunk_size,
-                "n_action_steps": cfg.n_action_steps,
-                "build_s": build_s,
-            }
-            if label in common.SIMVLA_VARIANTS:
-                row["flop_model"] = simvla_flops(cfg, policy.vlm_config, len(common.CAMERAS))
-        else:
-            row["bf16_mode"] = common.BF16_MODE["SimVLA" if label in common.SIMVLA_VARIANTS else label]
-        log(f"built {label} {precision}: {row['params_total'] / 1e6:.1f} M params in {build_s:.0f} s")
-
-    for label, (policy, batch) in policies.items():  # warm-up (fp32: under the FLOP counter)
-        if precision == "fp32" and label not in common.NOT_COUNTED:
-            rows[label]["flop_counted"], out = counted_flops(lambda p=policy, b=batch: _chunk(p, b))
-        else:
-            out = _chunk(policy, batch)
-        if not torch.isfinite(out.float()).all():
-            raise RuntimeError(f"{label} {precision}: non-finite actions")
-        rows[label]["action_shape"] = tuple(out.shape)
-    times = {label: [] for label in policies}
-    for r in range(repeats):  # interleaved: one chunk of every row per round
-        for label, (policy, batch) in policies.items():
-            common.sync(device)
-            t = time.perf_counter()
-            _chunk(policy, batch)
-            common.sync(device)
-            times[label].append(time.perf_counter() - t)
-        log(
-            f"{precision} round {r + 1}/{repeats}: "
-            + ", ".join(f"{k} {v[-1]:.2f}s" for k, v in times.items())
-        )
-    for label, ts in times.items():
-        rows[label][precision] = {
-            "median_s": statistics.median(ts),
-            "min_s": min(ts),
-            "max_s": max(ts),
-            "all_s": ts,
+def inference_worker(spec: dict) -> dict:
+    """Runs in its own process: build one policy, a warm-up chunk (fp32: under the FLOP counter), then
+    `repeats` timed chunks, and a profile if asked."""
+    label, precision, device = spec["label"], spec["precision"], spec["device"]
+    assets = {k: Path(v) for k, v in spec["assets"].items()}
+    t = time.perf_counter()
+    policy, pre = common.build_policy(label, device, assets, bf16=precision == "bf16")
+    batch = pre(common.raw_observation(1))
+    row, cfg = {}, policy.config
+    if precision == "fp32":
+        row |= {
+            "params_total": common.n_params(policy),
+            "params_trainable": common.n_params(policy, trainable_only=True),
+            "chunk_size": cfg.chunk_size,
+            "n_action_steps": cfg.n_action_steps,
+            "build_s": time.perf_counter() - t,
         }
-    for label in (lb for lb in profile if lb in policies):
-        rows[label].setdefault("profile", {})[precision] = top_ops(lambda p=policies[label]: _chunk(*p))
+        if label in common.SIMVLA_VARIANTS:
+            row["flop_model"] = simvla_flops(cfg, policy.vlm_config, len(common.CAMERAS))
+    else:
+        row["bf16_mode"] = common.BF16_MODE["SimVLA" if label in common.SIMVLA_VARIANTS else label]
+    if precision == "fp32" and label not in common.NOT_COUNTED:
+        row["flop_counted"], out = counted_flops(lambda: _chunk(policy, batch))
+    else:
+        out = _chunk(policy, batch)
+    if not torch.isfinite(out.float()).all():
+        raise RuntimeError(f"{label} {precision}: non-finite actions")
+    row["action_shape"] = tuple(out.shape)
+    times = []
+    for _ in range(spec["repeats"]):
+        common.sync(device)
+        start = time.perf_counter()
+        _chunk(policy, batch)
+        common.sync(device)
+        times.append(time.perf_counter() - start)
+    row[precision] = {
+        "median_s": statistics.median(times),
+        "min_s": min(times),
+        "max_s": max(times),
+        "all_s": times,
+    }
+    if spec["profile"]:
+        row["profile"] = {precision: top_ops(lambda: _chunk(policy, batch))}
+    return row
+
+
+if __name__ == "__main__":
+    worker_spec = json.loads(sys.argv[1])
+    if worker_spec["tiny"]:
+        from train_memory import toy_heads
+
+        toy_heads()
+    print(json.dumps(inference_worker(worker_spec)))

@@ -36,7 +36,7 @@ def table(rows, train, gemm, labels) -> str:
         "mem ×SmolVLA",
     ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for precision in ("fp32", "bf16"):
+    for precision in [p for p in ("fp32", "bf16") if p in gemm]:
         ref = rows.get("SmolVLA", {}).get(precision)
         ref_train = train.get(("SmolVLA", precision, ()), {})
         for label in labels:
@@ -135,10 +135,9 @@ def speed_report(rows, train, gemm, labels, info, device, repeats, steps, warmup
         f"machine: {info['cpu']}, {info['cores']} cores, torch {info['torch']} ({info['threads']} threads)"
         + (f", {info['gpu']}" if "gpu" in info else "")
         + f"; load avg start {info['load_avg_start'][0]:.1f}, end {info['load_avg_end'][0]:.1f}",
-        f"GEMM 2048³ ceiling (best of start/end): fp32 {gemm['fp32']['best']:.0f} GFLOP/s, "
-        f"bf16 {gemm['bf16']['best']:.0f} GFLOP/s "
-        f"(medians {gemm['fp32']['median']:.0f} / {gemm['bf16']['median']:.0f})",
-        f"chunk: median of {repeats} after 1 warm-up, rows interleaved; training (batch {TRAIN_BATCH}): "
+        "GEMM 2048³ ceiling (best of start/end): "
+        + ", ".join(f"{p} {g['best']:.0f} GFLOP/s (median {g['median']:.0f})" for p, g in gemm.items()),
+        f"chunk: median of {repeats} after 1 warm-up, one process per row; training (batch {TRAIN_BATCH}): "
         f"median of {steps} step(s){' after 1 warm-up' if warmup else ', first step, no warm-up'}, "
         "one subprocess per row\n",
         table(rows, train, gemm, labels),
@@ -152,7 +151,11 @@ def speed_report(rows, train, gemm, labels, info, device, repeats, steps, warmup
         )
         + "); ×SmolVLA compares rows of the same precision.",
         "bf16: "
-        + "; ".join(dict.fromkeys(f"{lb.split()[0]}: {rows[lb]['bf16_mode']}" for lb in labels))
+        + (
+            "; ".join(dict.fromkeys(f"{lb.split()[0]}: {rows[lb]['bf16_mode']}" for lb in labels))
+            if "bf16" in gemm
+            else "not run (--precisions fp32)"
+        )
         + ". Training bf16 = torch.autocast (as lerobot-train with --policy.dtype=bfloat16); "
         "X-VLA also casts its weights.",
         f"peak mem: {_peak(device)}; OOM = the subprocess crossed the memory cap shown "

@@ -80,6 +80,7 @@ def main(argv=None):
     parser.add_argument(
         "--precisions",
         default="fp32,bf16",
+        choices=["fp32", "fp32,bf16"],  # the table's build facts come from the fp32 rows
         help="inference precisions to run (fp32 alone on a CPU without bf16 units, where bf16 takes hours)",
     )
     parser.add_argument(
@@ -128,8 +129,6 @@ def main(argv=None):
         parser.error("--device cuda: no CUDA device visible")
     if args.memory_options and args.skip_train:
         parser.error("--memory-options only trains: drop --skip-train")
-    if not set(args.precisions.split(",")) <= {"fp32", "bf16"} or "fp32" not in args.precisions.split(","):
-        parser.error("--precisions: fp32 or fp32,bf16 (the table's build facts come from the fp32 rows)")
     repeats = args.repeats or (1 if args.quick else 5)
     steps, warmup = args.train_steps or (1 if args.quick else 2), not args.quick
     labels = [lb for lb in [*SIMVLA_VARIANTS, *BASELINES] if lb not in CUDA_ONLY or args.device == "cuda"]

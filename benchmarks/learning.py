@@ -181,7 +181,10 @@ def time_policy(checkpoint: Path, dataset: Path, batch_size: int, repeats: int) 
     }
 
 
-def wait_until_quiet(limit_s: float, load: float = 0.6) -> float:
+QUIET_LOAD = 0.6  # a 1-minute load average under which the machine times nothing else
+
+
+def wait_until_quiet(limit_s: float, load: float = QUIET_LOAD) -> float:
     """Timings mean nothing while another job shares the cores: wait up to `limit_s` for the 1-minute load
     average to fall below `load`; returns the load average it starts at."""
     deadline = time.monotonic() + limit_s
@@ -445,7 +448,7 @@ def main(argv=None) -> dict:
     for name in (n for n in TRAINED if n in needed):
         if name not in timing:
             load = wait_until_quiet(0 if args.quick else 900)
-            if load > 0.6 and not args.quick:
+            if load > QUIET_LOAD and not args.quick:
                 raise SystemExit(
                     f"stage 4 times each policy alone, but the load average is {load:.2f} after 15 min: "
                     "rerun the same command when nothing else runs (every other stage is cached)"

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import learning
 from learning import (
     REPO_ID,
     evaluate,
@@ -41,18 +42,19 @@ from lerobot_policy_simvla.dataset_tools.libero.experiment import small_simvla_f
 
 # held out: task 2, which SimVLA learned best from its own demos in the first run (4/10); the other three
 # tasks of that run pretrain. Demos and evaluation episodes as there, but 20 episodes on one task.
+FIRST_RUN = learning.DEFAULT  # the first run's recipe: demos per task, steps, batch, image size, budgets
 DEFAULT = dict(
     pretrain_tasks="0,1,8",
     task=2,
-    demos_pretrain=10,
+    demos_pretrain=FIRST_RUN["demos"],
     demos=5,
-    pretrain_steps=1000,
+    pretrain_steps=FIRST_RUN["steps"],
     steps=500,
-    batch_size=8,
+    batch_size=FIRST_RUN["batch_size"],
     eval_episodes=20,
-    episode_length=160,
-    record_steps=160,
-    image=64,
+    episode_length=FIRST_RUN["episode_length"],
+    record_steps=FIRST_RUN["record_steps"],
+    image=FIRST_RUN["image"],
 )
 QUICK = DEFAULT | dict(
     pretrain_tasks="0", task=1, demos_pretrain=1, demos=1, pretrain_steps=4, steps=4, batch_size=2,

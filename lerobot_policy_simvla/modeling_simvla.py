@@ -307,9 +307,13 @@ class SimVLAPolicy(PreTrainedPolicy):
             check_noise(noise, shape)
         rtc = {}  # LeRobot's RTC arguments, when lerobot-rollout --inference.type=rtc attached its processor
         if self.rtc_processor is not None:
-            rtc = dict(rtc_processor=self.rtc_processor, rtc_enabled=self.config.rtc_enabled)
-            rtc |= dict(inference_delay=inference_delay, prev_chunk_left_over=prev_chunk_left_over)
-            rtc |= dict(execution_horizon=execution_horizon)
+            rtc = {
+                "rtc_processor": self.rtc_processor,
+                "rtc_enabled": self.config.rtc_enabled,
+                "inference_delay": inference_delay,
+                "prev_chunk_left_over": prev_chunk_left_over,
+                "execution_horizon": execution_horizon,
+            }
         # no_grad inside the body, not as a decorator: mutmut (docs/mutation_testing.md) skips decorated code.
         # Under bf16 inference, autocast casts the fp32 inputs of the matmuls (noise, state, time embedding).
         with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.inference_only):

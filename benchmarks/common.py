@@ -23,9 +23,9 @@ IMAGE_SIZE, STATE_DIM, ACTION_DIM, TRAIN_BATCH = 384, 8, 7, 8
 # The SimVLA rows: label → config overrides. SmolVLA and X-VLA (BASELINES) use their LeRobot defaults.
 SIMVLA_VARIANTS = {
     "SimVLA-S": dict(head_size="small"),
-    "SimVLA-S prefix-cache": dict(head_size="small", context_attends_actions=False),
+    "SimVLA-S prefix-cache": dict(head_size="small", prefix_cache=True),
     "SimVLA-L": dict(head_size="large"),
-    "SimVLA-L prefix-cache": dict(head_size="large", context_attends_actions=False),
+    "SimVLA-L prefix-cache": dict(head_size="large", prefix_cache=True),
     "SimVLA-S compiled": dict(head_size="small", compile_model=True),  # VLM encode + velocity, inductor
     "SimVLA-L compiled": dict(head_size="large", compile_model=True),
     "SimVLA-S cuda-graph": dict(head_size="small", cuda_graph=True),  # --device cuda only

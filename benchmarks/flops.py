@@ -46,7 +46,7 @@ def simvla_flops(cfg, vlm_config, n_views: int) -> dict[str, float]:
 
     Tokens: each view gives (S/p)² SigLIP patches, pixel-shuffled to (S/p)²/r² LM tokens; the LM sees
     [views | text] (text padded to tokenizer_max_length); the head sees [H action tokens | those L
-    context tokens] (conditioning="concat"). context_attends_actions=False runs the context stream
+    context tokens] (conditioning="concat"). prefix_cache=True runs the context stream
     through the head once (keys/values cached) and each Euler step only the H action tokens.
     """
     if cfg.conditioning != "concat":
@@ -69,11 +69,11 @@ def simvla_flops(cfg, vlm_config, n_views: int) -> dict[str, float]:
     mlp = int(d * cfg.head_mlp_ratio)
     context_proj = _linear(n_ctx, t.hidden_size, d)
     io = _linear(h, cfg.action_dim + cfg.state_dim + cfg.head_time_dim, d) + _linear(h, d, cfg.action_dim)
-    if cfg.context_attends_actions:
-        prefix, step = 0, depth * _head_block(h + n_ctx, h + n_ctx, d, mlp) + io
-    else:
+    if cfg.prefix_cache:
         prefix = depth * _head_block(n_ctx, n_ctx, d, mlp)
         step = depth * _head_block(h, h + n_ctx, d, mlp) + io
+    else:
+        prefix, step = 0, depth * _head_block(h + n_ctx, h + n_ctx, d, mlp) + io
     parts = {
         "vision": vision,
         "connector": connector,

@@ -5,7 +5,7 @@ lerobot-eval in LIBERO, for the trained policy and for the same policy untrained
     # smoke test:
     python examples/libero_quickstart.py --episodes 2 --steps 20 --eval-episodes 1 --episode-length 30
     # any --policy.* flag:
-    python examples/libero_quickstart.py --out outputs/qs_prefix --policy.context_attends_actions=false
+    python examples/libero_quickstart.py --out outputs/qs_prefix --policy.prefix_cache=true
 
 Everything lands in --out: dataset/, tiny_vlm/, train/ (checkpoints), untrained/ (the same checkpoint with
 freshly initialised weights), eval/ and eval_untrained/ (videos, eval_info.json) and summary.json.

@@ -155,13 +155,13 @@ class ActionHead(nn.Module):
         time_dim=32,
         max_len=512,
         conditioning="concat",
-        context_attends_actions=True,
+        prefix_cache=False,
     ):
         super().__init__()
         self.conditioning, self.chunk_size, self.time_dim = conditioning, chunk_size, time_dim
-        # False (concat only), the prefix cache: the context stream never sees the actions, so it runs through
-        # the blocks once per chunk and each Euler step reuses its per-layer keys/values.
-        self.context_attends_actions, self.max_len = context_attends_actions, max_len
+        # The prefix cache (concat only): the context stream never sees the actions, so it runs through the
+        # blocks once per chunk and each Euler step reuses its per-layer keys/values.
+        self.prefix_cache, self.max_len = prefix_cache, max_len
         adaln = conditioning == "adaln"
         token_in = action_dim if adaln else action_dim + state_dim + time_dim
         self.action_encoder = nn.Linear(token_in, hidden_size)
@@ -224,7 +224,7 @@ class ActionHead(nn.Module):
             )
         tokens = tokens + self.pos_emb[:, self.chunk_size : n]  # context positions follow the H actions
         ctx = ObservationContext(tokens, token_mask, state)
-        if not self.context_attends_actions:  # the prefix cache: the context stream once, keep its (k, v)
+        if self.prefix_cache:  # the context stream once, keep its (k, v)
             ctx.prefix_kv, h = [], tokens
             for blk in self.blocks:
                 h, kv = self._call_block(blk, h, key_mask=token_mask, prefix=True)
@@ -256,7 +256,7 @@ class ActionHead(nn.Module):
         # concat: the action queries see [actions | context]; the actions are never masked
         mask = ctx.token_mask
         key_mask = None if mask is None else torch.cat([mask.new_ones(b, h), mask], dim=1)  # (B, H + L)
-        if not self.context_attends_actions:
+        if self.prefix_cache:
             for blk, kv in zip(self.blocks, ctx.prefix_kv, strict=True):
                 x = self._call_block(blk, x, key_mask=key_mask, prefix_kv=kv)
         else:

@@ -156,10 +156,8 @@ def check_config(c) -> None:
             f"head_max_len={c.head_max_len} is invalid: the head's sequence holds chunk_size="
             f"{c.chunk_size} action tokens plus the VLM tokens, so it must exceed chunk_size"
         )
-    if not c.context_attends_actions and c.conditioning != "concat":
-        raise ValueError(
-            "context_attends_actions=False is invalid here: it only applies to conditioning='concat'"
-        )
+    if c.prefix_cache and c.conditioning != "concat":
+        raise ValueError("prefix_cache=True is invalid here: it only applies to conditioning='concat'")
     missing = sorted({"VISUAL", "STATE", "ACTION"} - set(c.normalization_mapping))
     if missing:
         raise ValueError(
@@ -275,17 +273,17 @@ def check_cameras(config, batch: dict) -> None:
             'with --rename_map=\'{"<env key>": "<policy key>"}\' or drop the extra camera'
         )
     cameras = config.cameras
-    absent = [c for c in cameras if c not in batch]
-    if len(absent) > config.empty_cameras or len(absent) == len(cameras):
+    missing = [c for c in cameras if c not in batch]
+    if len(missing) > config.empty_cameras or len(missing) == len(cameras):
         given = sorted(k for k in batch if k.startswith("observation.image"))
         allow = (
             "at least one camera must be present"
-            if len(absent) == len(cameras)
-            else f"or train with --policy.empty_cameras={len(absent)} to let that many views be absent"
+            if len(missing) == len(cameras)
+            else f"or train with --policy.empty_cameras={len(missing)} to let that many cameras be missing"
         )
         raise KeyError(
-            f"camera(s) {absent} expected by the policy are missing from the observation (cameras "
-            f'present: {given}). Map names with --rename_map=\'{{"<env key>": "{absent[0]}"}}\', {allow}'
+            f"camera(s) {missing} expected by the policy are missing from the observation (cameras "
+            f'present: {given}). Map names with --rename_map=\'{{"<env key>": "{missing[0]}"}}\', {allow}'
         )
 
 

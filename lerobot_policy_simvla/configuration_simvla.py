@@ -19,7 +19,7 @@ from .checks import check_config, check_features, check_one_of
 
 HEAD_PRESETS = {"small": (768, 12, 12), "large": (1024, 24, 16)}  # (hidden, depth, heads), T6
 HEAD_FIELDS = ("head_hidden_size", "head_depth", "head_num_heads")  # what a preset fills in
-EMPTY_CAMERA_PREFIX = "observation.images.empty_camera_"  # SmolVLA's and pi0's placeholder names
+EMPTY_CAMERA_PREFIX = "observation.images.empty_camera_"  # SmolVLA's and pi0's empty-camera names
 VLM_SUBDIR = "vlm"  # VLM config + tokenizer inside every checkpoint: it rebuilds without the base VLM
 logger = logging.getLogger(__name__)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -43,9 +43,9 @@ class SimVLAConfig(PreTrainedConfig):
     n_action_steps: int = 5  # executed before re-planning (authors: LIBERO receding horizon, §3.3)
     # Cameras in the order the VLM sees them; None = every VISUAL input feature in input order.
     camera_keys: list[str] | None = None
-    # Views that may be absent (SmolVLA/pi0/X-VLA's field): adds N always-blank placeholder cameras
-    # observation.images.empty_camera_{i}, and lets up to N cameras be missing from an observation. A
-    # blank view keeps its slot and is masked out of the VLM and the head: it never changes the actions.
+    # Cameras that may be missing (SmolVLA/pi0/X-VLA's field): adds N empty cameras
+    # observation.images.empty_camera_{i}, and lets up to N cameras be missing from an observation. An
+    # empty view keeps its slot and is masked out of the VLM and the head: it never changes the actions.
     empty_cameras: int = 0
     state_key: str = "observation.state"  # proprio s_t; multi-key robots: merge with simvla-merge-keys
     # [[key, dim], ...] of a merged action (simvla-merge-keys); read from the dataset when training on one.
@@ -84,7 +84,7 @@ class SimVLAConfig(PreTrainedConfig):
     )
 
     # --- action head (§3.2) --------------------------------------------------------------------------
-    head_size: str = "large"  # preset, T6 default: large (1024, 24, 16); "small" = (768, 12, 12)
+    head_size: str = "large"  # §4.1 "small vs. large"; T6 default: large (1024, 24, 16); small (768, 12, 12)
     # The head's width / depth / attention heads: None = the preset's value (filled in at construction).
     head_hidden_size: int | None = None
     head_depth: int | None = None
@@ -94,9 +94,9 @@ class SimVLAConfig(PreTrainedConfig):
     head_time_dim: int = 32  # authors: 32-d sinusoid
     head_max_len: int = 512  # authors: learned position embedding [1, 512, hidden]
     conditioning: str = "concat"  # T6: concat (default) | cross_attention | adaln
-    # False = the "prefix cache": context tokens do not attend to action tokens, so their per-layer keys and
-    # values are computed once per chunk (~6x fewer head FLOPs). Changes the model: not the paper's.
-    context_attends_actions: bool = True
+    # The prefix cache: context tokens do not attend to action tokens, so their per-layer keys and values are
+    # computed once per chunk (~6x fewer head FLOPs). Changes the model: not the paper's (§3.2), so off.
+    prefix_cache: bool = False
 
     # --- flow matching (§3.1) ------------------------------------------------------------------------
     num_inference_steps: int = 10  # Euler steps (authors; §3.1 "a small number")
@@ -132,6 +132,11 @@ class SimVLAConfig(PreTrainedConfig):
     # --- deployment ----------------------------------------------------------------------------------
     rtc_config: RTCConfig | None = None  # Real-Time Chunking; set by lerobot-rollout --inference.type=rtc
 
+    # --- renamed fields: LeRobot parses every config.json with draccus, before any plugin code runs, and
+    # draccus refuses unknown fields, so an old name stays a field for the checkpoints that hold it; its value
+    # moves to the new field when the config is built ---------------------------------------------------
+    context_attends_actions: bool | None = None  # now prefix_cache (= not context_attends_actions)
+
     # (VLM config, tokenizer) of the policy built from this config, set by SimVLAPolicy; not a field. Saved as
     # vlm/ beside config.json by every save of the config (LeRobot main's DCP-only and PEFT checkpoints too).
     vlm_config_and_tokenizer = None
@@ -147,12 +152,30 @@ class SimVLAConfig(PreTrainedConfig):
     def __post_init__(self):
         super().__post_init__()
         try:
+            self._move_renamed_fields()
             self._fill_head_from_preset()
             check_config(self)
         except ValueError as e:
             # lerobot-train's parser replaces this message with "Couldn't instantiate class SimVLAConfig"
             logger.error("invalid SimVLA config: %s", e)
             raise
+
+    def _move_renamed_fields(self) -> None:
+        if self.context_attends_actions is None:
+            return
+        prefix_cache = not self.context_attends_actions
+        if self.prefix_cache and not prefix_cache:
+            raise ValueError(
+                "context_attends_actions=True (its old name: a config saved before the rename) and "
+                "prefix_cache=True disagree: keep only prefix_cache"
+            )
+        logger.warning(
+            "context_attends_actions is now prefix_cache: read context_attends_actions=%s as prefix_cache=%s "
+            "(saving the checkpoint again writes the new name)",
+            self.context_attends_actions,
+            prefix_cache,
+        )
+        self.prefix_cache, self.context_attends_actions = prefix_cache, None
 
     def _fill_head_from_preset(self) -> None:
         check_one_of("head_size", self.head_size, list(HEAD_PRESETS))
@@ -166,8 +189,8 @@ class SimVLAConfig(PreTrainedConfig):
 
     # --- features ------------------------------------------------------------------------------------
     # Camera sets: LeRobot's `image_features` (every camera input feature), `cameras` (those the policy
-    # reads, in VLM order), `empty_camera_keys` (the blank placeholders), `view_keys` (the VLM's view slots:
-    # the cameras, then the placeholders; a batch's images, one per slot, are its views).
+    # reads, in VLM order), `empty_camera_keys` (the empty cameras), `view_keys` (the VLM's view slots:
+    # the cameras, then the empty cameras; a batch's images, one per slot, are its views).
     @property
     def empty_camera_keys(self) -> list[str]:
         return [f"{EMPTY_CAMERA_PREFIX}{i}" for i in range(self.empty_cameras)]
@@ -181,11 +204,11 @@ class SimVLAConfig(PreTrainedConfig):
 
     @property
     def view_keys(self) -> list[str]:
-        """Every view slot of the VLM: the cameras, then the empty-camera placeholders."""
+        """Every view slot of the VLM: the cameras, then the empty cameras."""
         return self.cameras + self.empty_camera_keys
 
     def validate_features(self) -> None:
-        """Called by the policy: the placeholders of empty_cameras become input features (as SmolVLA's, never
+        """Called by the policy: the empty cameras become input features (as SmolVLA's, never
         in a batch), then the features are checked (checks.check_features)."""
         visual = [k for k in self.image_features if k not in self.empty_camera_keys]
         for key in self.empty_camera_keys:

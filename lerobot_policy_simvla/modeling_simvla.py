@@ -75,7 +75,7 @@ def head_from_config(config: SimVLAConfig, context_dim: int) -> ActionHead:
         time_dim=config.head_time_dim,
         max_len=config.head_max_len,
         conditioning=config.conditioning,
-        context_attends_actions=config.context_attends_actions,
+        prefix_cache=config.prefix_cache,
     )
 
 
@@ -83,7 +83,7 @@ def head_from_config(config: SimVLAConfig, context_dim: int) -> ActionHead:
 class ModelInputs:
     """A checked batch, as the model reads it (`SimVLAPolicy.prepare_inputs`)."""
 
-    views: tuple[Tensor | None, ...]  # per view slot (config.view_keys): (B, 3, H, W) in [0, 1]; None = blank
+    views: tuple[Tensor | None, ...]  # per view slot (config.view_keys): (B, 3, H, W) in [0, 1]; None = empty
     image_mask: Tensor | None  # (B, V) True = a real view; None = every view is real
     input_ids: Tensor  # (B, L) instruction tokens, padded to L = tokenizer_max_length
     text_mask: Tensor | None  # (B, L) True = a real token; None = pads attended too (mask_padding=False)
@@ -334,9 +334,9 @@ class SimVLAPolicy(PreTrainedPolicy):
         check_values({c.state_key: state} | ({"action": actions} if targets else {}), given)
         if c.authors_resize_via is not None:
             given = {k: authors_pixel_path(v, c.authors_resize_via, c.image_size) for k, v in given.items()}
-        views = [given.get(key) for key in self.view_keys]  # None: a blank slot
+        views = [given.get(key) for key in self.view_keys]  # None: an empty slot (empty or missing camera)
         image_mask = None
-        if None in views:  # made on the device (no host data to copy): False in the blank slots
+        if None in views:  # made on the device (no host data to copy): False in the empty slots
             image_mask = state.new_ones(state.shape[0], len(views), dtype=torch.bool)
             for i in [i for i, v in enumerate(views) if v is None]:
                 image_mask[:, i] = False

@@ -2,8 +2,8 @@
 
 LeRobot's normalizer silently passes a feature through when its stats are missing; a SimVLA trained
 or evaluated that way produces numbers that mean nothing (users of the authors' code report 0 % success
-from exactly that), so here a normalised feature without usable stats is an error: at build time and each
-time a saved pipeline is loaded, by any caller (the checked steps are saved with it, their stats in its JSON).
+from exactly that), so here a normalised feature without usable stats is an error: at build time, each
+time a saved pipeline is loaded, by any caller, and at the first call of a step that never got stats.
 """
 
 import json
@@ -20,7 +20,6 @@ from lerobot.processor import (
     make_default_policy_processor_steps,
     make_policy_processor_pipelines,
 )
-from lerobot.processor.converters import to_tensor
 from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME, POLICY_PREPROCESSOR_DEFAULT_NAME
 from safetensors import SafetensorError
 from safetensors.torch import load_file
@@ -32,24 +31,34 @@ logger = logging.getLogger(__name__)
 
 
 class _CheckedStats:
-    """Keeps the stats in the pipeline JSON (no state file to lose or truncate) and checks them whenever the
-    step is built, from that file or from an override (lerobot-train's fine-tuning). The subclasses bear the
-    names LeRobot registers its steps under: lerobot-train's override keys, and LeRobot keys an unregistered
-    step by its class name."""
+    """LeRobot's (un)normalizer, saved as LeRobot saves it (the stats in the step's safetensors state file),
+    with the stats checked wherever they come from: given to the constructor (the dataset's, lerobot-train's
+    fine-tuning override, or the pipeline JSON of a checkpoint saved before they moved to the state file), or
+    loaded from the state file by LeRobot's loader. That loader wraps a constructor's error after the step's
+    whole config but passes on `load_state_dict`'s as it is, so a bad state file's message leads with its
+    reason. The subclasses bear the names LeRobot registers its steps under: lerobot-train's override keys,
+    and LeRobot keys an unregistered step by its class name."""
 
     _registry_name = None  # saved as "class": <module>.<class>, so loading imports it without the plugin
+    _stats_checked = False
 
     def __post_init__(self):
         super().__post_init__()
-        check_stats(self.features, self.norm_map, self._tensor_stats, self.pipeline_file)
+        if self.stats:  # else a saved pipeline's step, whose stats come next, from its state file
+            self._check_stats(self.pipeline_file)
 
-    def get_config(self) -> dict[str, Any]:
-        stats = to_tensor({k: v for k, v in self.stats.items() if k in self.features})  # float32, as held
-        lists = {k: {n: t.tolist() for n, t in s.items()} for k, s in stats.items()}  # exact in JSON
-        return super().get_config() | {"stats": lists}
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        super().load_state_dict(state)
+        self._check_stats(f"the stats file of {self.pipeline_file}'s {type(self).__name__}")
 
-    def state_dict(self) -> dict[str, torch.Tensor]:
-        return {}  # the stats are in get_config
+    def _check_stats(self, source: str) -> None:
+        check_stats(self.features, self.norm_map, self._tensor_stats, source)
+        self._stats_checked = True
+
+    def __call__(self, transition):
+        if not self._stats_checked:  # built without stats and none loaded (no state file named in the JSON)
+            self._check_stats(f"{self.pipeline_file} (its {type(self).__name__} loaded no stats)")
+        return super().__call__(transition)
 
     def _apply_transform(self, tensor: torch.Tensor, key: str, feature_type, *, inverse: bool = False):
         """In float32: LeRobot casts its stats to the input's dtype, so int stats would scale an int state."""
@@ -79,16 +88,26 @@ def load_stats_file(file: Path) -> dict[str, dict]:
     return stats
 
 
+def saved_stats(spec_file: Path, step: dict) -> tuple[dict, str]:
+    """A saved (un)normalizer step's stats and the file they are in: its state file, or the pipeline JSON of
+    a checkpoint saved while the checked steps kept them there."""
+    if "stats" in step.get("config", {}):
+        return step["config"]["stats"], str(spec_file)
+    if "state_file" not in step:
+        raise ValueError(f"{spec_file}: its (un)normalizer step names no stats file: re-download it")
+    stats_file = spec_file.parent / step["state_file"]
+    if not stats_file.is_file():
+        raise FileNotFoundError(f"{stats_file} ({spec_file.name}'s stats) is missing: re-download it")
+    return load_stats_file(stats_file), str(stats_file)
+
+
 def check_saved_processors(directory: Path, config: SimVLAConfig) -> None:
     """The saved processors' stats, checked when the policy loads from `directory`, before LeRobot's loader
-    builds the steps (lerobot-eval, lerobot-rollout, the policy server and a resume load the policy first).
-
-    Today's checked steps: built here as LeRobot's loader builds them, so the same check and message, but
-    raised as it is; the loader would raise it inside its own ValueError, after the step's whole config
-    (`DataProcessorPipeline._instantiate_step`). A checkpoint saved before the checked steps holds
-    LeRobot's own (un)normalizer, which loads its stats file unchecked: its stats are checked here."""
+    builds the steps (lerobot-eval, lerobot-rollout, the policy server and a resume load the policy first),
+    naming the file they are in. A checkpoint saved before the checked steps holds LeRobot's own
+    (un)normalizer, which loads its state file unchecked: it is checked the same way."""
     features = {**config.input_features, **config.output_features}
-    checked = {f"{c.__module__}.{c.__name__}": c for c in (normalizer_processor, unnormalizer_processor)}
+    checked = {f"{c.__module__}.{c.__name__}" for c in (normalizer_processor, unnormalizer_processor)}
     for pipeline in (POLICY_PREPROCESSOR_DEFAULT_NAME, POLICY_POSTPROCESSOR_DEFAULT_NAME):
         spec_file = Path(directory) / f"{pipeline}.json"
         if not spec_file.is_file():
@@ -98,23 +117,15 @@ def check_saved_processors(directory: Path, config: SimVLAConfig) -> None:
         except (json.JSONDecodeError, KeyError) as e:
             raise ValueError(f"{spec_file} is not a processor pipeline file ({e}): re-download it") from e
         for step in steps:
-            if step.get("class") in checked:
-                try:
-                    checked[step["class"]](**step.get("config", {}))  # raises on bad stats
-                except TypeError as e:  # a config the step does not take
-                    raise ValueError(
-                        f"{spec_file}: a corrupt {step['class']} step ({e}): re-download it"
-                    ) from e
+            if step.get("class") not in checked and step.get("registry_name") not in (
+                "normalizer_processor",
+                "unnormalizer_processor",
+            ):
                 continue
-            if step.get("registry_name") not in ("normalizer_processor", "unnormalizer_processor"):
-                continue
-            stats_file = Path(directory) / str(step.get("state_file"))
-            if not stats_file.is_file():
-                raise FileNotFoundError(f"{stats_file} ({spec_file.name}'s stats) is missing: re-download it")
-            stats = load_stats_file(stats_file)
             saved = step.get("config", {})
+            stats, source = saved_stats(spec_file, step)
             own = {k: features[k] for k in saved.get("features", features) if k in features}
-            check_stats(own, saved.get("norm_map", config.normalization_mapping), stats, str(stats_file))
+            check_stats(own, saved.get("norm_map", config.normalization_mapping), stats, source)
 
 
 def make_simvla_pre_post_processors(

@@ -24,7 +24,7 @@ logger = logging.getLogger(__name__)
 
 
 class VLMBackbone(nn.Module):
-    """Interface. `forward` takes normalised views (B, V, 3, S, S), a view mask (B, V) (False = a blank view,
+    """Interface. `forward` takes normalised views (B, V, 3, S, S), a view mask (B, V) (False = an empty view,
     masked out; None = every view is real), text ids (B, L) and a text mask (B, L) or None; it returns
     Z_t (B, N, D) and its mask (None = attend to every token)."""
 
@@ -50,7 +50,7 @@ class VLMBackbone(nn.Module):
         tokens_per_view = views.shape[1]
         views = views.reshape(b, v * tokens_per_view, views.shape[2])  # (B, V·T, D)
         token_mask = None
-        if text_mask is not None or image_mask is not None:  # padded text, or blank views
+        if text_mask is not None or image_mask is not None:  # padded text, or empty views
             text_mask = torch.ones_like(input_ids, dtype=torch.bool) if text_mask is None else text_mask
             image_mask = images.new_ones(b, v, dtype=torch.bool) if image_mask is None else image_mask
             token_mask = torch.cat([image_mask.repeat_interleave(tokens_per_view, dim=1), text_mask], dim=1)
@@ -214,13 +214,13 @@ def image_stats(config) -> tuple[Tensor, Tensor]:
 
 
 def views_to_pixels(views: tuple[Tensor | None, ...], config, mean: Tensor, std: Tensor) -> Tensor:
-    """(B, V, 3, S, S) VLM input: each view resized to image_size, a blank slot all zeros, then the image
+    """(B, V, 3, S, S) VLM input: each view resized to image_size, an empty slot all zeros, then the image
     `mean` / `std` (1, 1, 3, 1, 1). Runs inside the model (and its compiled graph), on the device."""
     size, mode = (config.image_size, config.image_size), config.resize_interpolation
     shown = [v for v in views if v is not None][0]
-    blank = shown.new_zeros(shown.shape[0], 3, *size)
+    empty = shown.new_zeros(shown.shape[0], 3, *size)
     resized = [
-        blank if v is None
+        empty if v is None
         else v if v.shape[-2:] == size
         else F.interpolate(v, size=size, mode=mode, antialias=True, align_corners=False)
         for v in views

@@ -10,7 +10,7 @@ weights) and sharded with torch's own `fully_shard` on a gloo CPU mesh: first ev
 (step, rank), so `reference` below can replay the same run unsharded in one process.
 `--save_after=K`: after K steps, model and optimizer are saved, sharded, through torch.distributed.checkpoint
 (DCP) to DIR/ckpt. `--resume_from=CKPT`: new processes load such a checkpoint and continue from its step.
-`--prefix_cache`: the head with context_attends_actions=False (its blocks' prefix_forward runs the context).
+`--prefix_cache`: the head with prefix_cache=True (its blocks' prefix_forward runs the context).
 Each rank writes DIR/rank<R>.json: its losses, the wrapped classes and each parameter's local shard size.
 """
 
@@ -33,9 +33,7 @@ def build_policy(vlm: str, prefix_cache: bool = False):
 
     torch.manual_seed(0)
     # fp32; train_seed=None: the policy keeps the global RNG, which rank_loss seeds
-    config = make_config(
-        Path(vlm), dtype="float32", train_seed=None, context_attends_actions=not prefix_cache
-    )
+    config = make_config(Path(vlm), dtype="float32", train_seed=None, prefix_cache=prefix_cache)
     return SimVLAPolicy(config).train()
 
 

@@ -10,9 +10,9 @@ from report import memory_table
 from lerobot_policy_simvla import SimVLAPolicy
 
 
-@pytest.mark.parametrize("context_attends_actions", [True, False])
-def test_flop_model_matches_the_flop_counter(tiny_smolvlm, context_attends_actions):
-    policy = SimVLAPolicy(make_config(tiny_smolvlm, context_attends_actions=context_attends_actions)).eval()
+@pytest.mark.parametrize("prefix_cache", [False, True])
+def test_flop_model_matches_the_flop_counter(tiny_smolvlm, prefix_cache):
+    policy = SimVLAPolicy(make_config(tiny_smolvlm, prefix_cache=prefix_cache)).eval()
     batch = make_batch()
     del batch["action"], batch["action_is_pad"]
     batch = {k: v[:1] for k, v in batch.items()}  # the model is per chunk of batch 1
@@ -28,7 +28,7 @@ def test_prefix_cache_is_cheaper_per_step(tiny_smolvlm):
     cfg = make_config(tiny_smolvlm)
     vlm_config = SimVLAPolicy(cfg).vlm_config
     full = simvla_flops(cfg, vlm_config, 2)
-    cached = simvla_flops(make_config(tiny_smolvlm, context_attends_actions=False), vlm_config, 2)
+    cached = simvla_flops(make_config(tiny_smolvlm, prefix_cache=True), vlm_config, 2)
     assert cached["head_per_step"] < full["head_per_step"] and cached["vision"] == full["vision"]
     with pytest.raises(NotImplementedError):
         simvla_flops(make_config(tiny_smolvlm, conditioning="adaln"), vlm_config, 2)

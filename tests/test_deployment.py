@@ -1,4 +1,4 @@
-"""Deployment paths (docs/deployment.md): Real-Time Chunking, LoRA fine-tuning, absent cameras, the
+"""Deployment paths (docs/deployment.md): Real-Time Chunking, LoRA fine-tuning, missing cameras, the
 compile flag rollout sets, and the model card. The real lerobot-rollout runs are in test_rollout.py, the
 async policy server in test_policy_server.py."""
 
@@ -105,8 +105,8 @@ def test_compile_model_is_the_flag(tiny_smolvlm):
     assert plain.sample_actions == plain.model.sample_actions  # the bound method itself
 
 
-# --- cameras absent from an observation ----------------------------------------------------------------
-def test_absent_views_are_blank_and_masked_out_of_the_vlm(tiny_smolvlm, monkeypatch):
+# --- cameras missing from an observation ---------------------------------------------------------------
+def test_missing_cameras_leave_empty_views_masked_out_of_the_vlm(tiny_smolvlm, monkeypatch):
     batch = make_batch()
     del batch["observation.images.image2"]
     with pytest.raises(KeyError, match="--policy.empty_cameras=1"):
@@ -117,9 +117,9 @@ def test_absent_views_are_blank_and_masked_out_of_the_vlm(tiny_smolvlm, monkeypa
         "observation.images.image2",
         "observation.images.empty_camera_0",
     ]
-    inputs = policy.prepare_inputs(batch)  # image2 absent, the placeholder always
+    inputs = policy.prepare_inputs(batch)  # image2 missing; empty_camera_0 always empty
     assert inputs.image_mask.tolist() == [[True, False, False]] * 2
-    # The VLM's tokens for the present view and the text do not depend on what the blank views hold.
+    # The VLM's tokens for the present view and the text do not depend on what the empty views hold.
     vlm, images = policy.model.vlm, views_to_pixels(inputs.views, policy.config, *image_stats(policy.config))
     noisy = images.clone()
     noisy[:, 1:] = torch.randn_like(noisy[:, 1:])

@@ -376,7 +376,7 @@ def test_identity_normalization_needs_no_stats_on_purpose(tiny_smolvlm):
         ({"conditioning": "film"}, "conditioning"),
         ({"head_size": "medium"}, "head_size"),
         ({"scheduler": "linear"}, "scheduler"),
-        ({"context_attends_actions": False, "conditioning": "adaln"}, "context_attends_actions"),
+        ({"prefix_cache": True, "conditioning": "adaln"}, "prefix_cache"),
         ({"head_depth": -1}, r"head_depth=-1 is invalid: expected an int ≥ 1"),
         ({"head_num_heads": 0}, r"head_num_heads=0 is invalid"),
         ({"head_hidden_size": 0}, r"head_hidden_size=0 is invalid"),
@@ -411,15 +411,15 @@ def test_limits_that_are_inclusive(tiny_smolvlm):
     assert make_config(tiny_smolvlm, n_action_steps=10).n_action_steps == 10  # = chunk_size
 
 
-def test_empty_camera_placeholders_take_the_first_cameras_shape(tiny_smolvlm):
+def test_empty_cameras_take_the_first_cameras_shape(tiny_smolvlm):
     from lerobot.configs import FeatureType, PolicyFeature
 
     config = make_config(tiny_smolvlm, empty_cameras=1)
     config.input_features["observation.images.image2"] = PolicyFeature(FeatureType.VISUAL, (3, 48, 64))
     config.validate_features()
-    placeholder = config.input_features["observation.images.empty_camera_0"]
+    empty = config.input_features["observation.images.empty_camera_0"]
     first = config.input_features["observation.images.image"]
-    assert placeholder == PolicyFeature(type=FeatureType.VISUAL, shape=first.shape) and first.shape != (
+    assert empty == PolicyFeature(type=FeatureType.VISUAL, shape=first.shape) and first.shape != (
         3,
         48,
         64,

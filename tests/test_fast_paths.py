@@ -125,7 +125,7 @@ def masked_reference(head: ActionHead, z, token_mask, state, x_t, t):
 
 
 def test_prefix_cache_variant_equals_its_masked_full_sequence():
-    head = tiny_head(depth=3, context_attends_actions=False)
+    head = tiny_head(depth=3, prefix_cache=True)
     z, state, x_t, t = torch.randn(2, 12, 24), torch.randn(2, 8), torch.randn(2, 10, 7), torch.rand(2)
     mask = torch.ones(2, 12, dtype=torch.bool)
     mask[1, 9:] = False
@@ -201,7 +201,7 @@ needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason=NO_CUDA)
     "variant",
     [
         {},
-        {"context_attends_actions": False},
+        {"prefix_cache": True},
         {"conditioning": "cross_attention"},
         {"conditioning": "adaln"},
         {"inference_bf16": True},
@@ -359,13 +359,13 @@ def test_view_tokens_equal_the_vision_models_own_forward(tiny_smolvlm):
     "vlm, flags",
     [
         ("tiny_smolvlm", {}),
-        ("tiny_smolvlm", {"context_attends_actions": False}),
+        ("tiny_smolvlm", {"prefix_cache": True}),
         ("tiny_smolvlm", {"conditioning": "cross_attention"}),
         ("tiny_smolvlm", {"conditioning": "adaln"}),
         ("tiny_smolvlm", {"empty_cameras": 1}),
         ("tiny_florence2", {}),
     ],
-    ids=["concat", "prefix cache", "cross_attention", "adaln", "a blank view", "florence2"],
+    ids=["concat", "prefix cache", "cross_attention", "adaln", "an empty view", "florence2"],
 )
 def test_views_to_actions_trace_as_one_graph(request, vlm, flags):
     """The model's tensors-to-actions function (resize and normalisation of the views, the VLM, the Euler

@@ -85,7 +85,7 @@ def test_dcp_resume_continues_the_trajectory(sharded, tiny_smolvlm, tmp_path):
 
 
 def test_the_prefix_cache_under_fsdp2(tiny_smolvlm, tmp_path):
-    """context_attends_actions=False runs the context through each block's prefix pass. FSDP2's hooks, which
+    """prefix_cache=True runs the context through each block's prefix pass. FSDP2's hooks, which
     gather a unit's parameters, run on module calls only, so the head calls that pass through the block's
     own call (`Block.forward(prefix=True)`); before, it failed with "aten.native_layer_norm.default got mixed
     torch.Tensor and DTensor". The same loss check as the default head."""

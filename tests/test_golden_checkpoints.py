@@ -47,8 +47,8 @@ def test_golden_checkpoint_predicts_the_same_actions(variant):
 
 def test_processors_rebuilt_from_the_config_equal_the_saved_ones(tmp_path):
     """make_simvla_pre_post_processors, from the stats these checkpoints saved with LeRobot's own steps (the
-    format before the checked steps), writes steps that load back with the same config and the same stats
-    of their features, bit for bit (now in the pipeline JSON, not a stats file)."""
+    format before the checked steps), writes steps that load back with the same config and the same stats,
+    bit for bit, in state files as LeRobot's."""
     from lerobot.policies.factory import make_pre_post_processors
 
     from lerobot_policy_simvla import make_simvla_pre_post_processors
@@ -59,13 +59,40 @@ def test_processors_rebuilt_from_the_config_equal_the_saved_ones(tmp_path):
     stats = load_stats_file(path / "policy_preprocessor_step_3_normalizer_processor.safetensors")
     for pipeline in make_simvla_pre_post_processors(config, stats):
         pipeline.save_pretrained(tmp_path)
-    assert not list(tmp_path.glob("*.safetensors"))
+    assert sorted(f.name for f in tmp_path.glob("*.safetensors")) == [
+        "policy_postprocessor_step_0.safetensors",
+        "policy_preprocessor_step_3.safetensors",
+    ]
     saved, rebuilt = (make_pre_post_processors(config, pretrained_path=str(p)) for p in (path, tmp_path))
     for old, new in zip(saved, rebuilt, strict=True):
         for a, b in zip(old.steps, new.steps, strict=True):
-            assert {k: v for k, v in b.get_config().items() if k != "stats"} == a.get_config()
-            held = {f"{k}.{n}": t for k, s in getattr(b, "_tensor_stats", {}).items() for n, t in s.items()}
-            kept = {
-                k: v for k, v in a.state_dict().items() if k.rsplit(".", 1)[0] in getattr(a, "features", {})
-            }
+            assert b.get_config() == a.get_config()
+            held, kept = b.state_dict(), a.state_dict()
             assert held.keys() == kept.keys() and all(torch.equal(held[k], kept[k]) for k in held)
+
+
+def test_a_renamed_field_of_an_old_checkpoint_loads_under_its_new_name(tmp_path, caplog):
+    """These checkpoints predate `prefix_cache` (then `context_attends_actions`, negated). LeRobot's loaders
+    parse config.json with draccus before any plugin code runs (lerobot-eval's --policy.path among them):
+    the old field still parses, moves to the new one with a warning that names it, and a re-save writes the
+    new name (the old one as null)."""
+    import json
+
+    from draccus.utils import ParsingError
+    from lerobot.configs import PreTrainedConfig
+
+    for variant, cached in (("prefix_cache", True), ("concat", False)):
+        assert "prefix_cache" not in json.loads((FIXTURES / variant / "config.json").read_text())
+        with caplog.at_level("WARNING"):
+            config = PreTrainedConfig.from_pretrained(FIXTURES / variant)
+        assert config.prefix_cache is cached and config.context_attends_actions is None
+        assert "context_attends_actions is now prefix_cache" in caplog.text
+        config.save_pretrained(tmp_path / variant)
+        saved = json.loads((tmp_path / variant / "config.json").read_text())
+        assert saved["prefix_cache"] is cached and saved["context_attends_actions"] is None
+        caplog.clear()
+        assert PreTrainedConfig.from_pretrained(tmp_path / variant).prefix_cache is cached
+        assert "context_attends_actions" not in caplog.text  # no warning for a config saved today
+    with pytest.raises(ParsingError) as err:  # draccus's, around the config's ValueError
+        PreTrainedConfig.from_pretrained(FIXTURES / "concat", cli_overrides=["--prefix_cache=true"])
+    assert "disagree: keep only prefix_cache" in str(err.value.__cause__)

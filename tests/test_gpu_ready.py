@@ -49,12 +49,12 @@ def second_chunk(policy: SimVLAPolicy, batch: dict, monkeypatch) -> tuple[Counte
     return made, syncs
 
 
-@pytest.mark.parametrize("absent_camera", [False, True], ids=["two_cameras", "a_blank_view"])
-def test_the_second_chunk_copies_nothing_from_the_host(tiny_smolvlm, monkeypatch, absent_camera):
-    policy = SimVLAPolicy(make_config(tiny_smolvlm, empty_cameras=int(absent_camera))).eval()
+@pytest.mark.parametrize("missing_camera", [False, True], ids=["two_cameras", "an_empty_view"])
+def test_the_second_chunk_copies_nothing_from_the_host(tiny_smolvlm, monkeypatch, missing_camera):
+    policy = SimVLAPolicy(make_config(tiny_smolvlm, empty_cameras=int(missing_camera))).eval()
     batch = make_batch(batch_size=1)
-    if absent_camera:
-        del batch["observation.images.image2"]  # its slot is blank: the view mask is made on the device
+    if missing_camera:
+        del batch["observation.images.image2"]  # its slot is empty: the view mask is made on the device
     made, syncs = second_chunk(policy, batch, monkeypatch)
     assert made["plugin"] == 0 and sum(made.values()) <= 1, made
     assert len(syncs) == 1 and "checks.py" in syncs[0], syncs

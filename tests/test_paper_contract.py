@@ -37,7 +37,7 @@ DEFAULTS = {
     "head_time_dim": (32, "authors"),
     "head_max_len": (512, "authors"),
     "conditioning": ("concat", "Table 6 default, §3.2"),
-    "context_attends_actions": (True, "§3.2: pure self-attention over all tokens"),
+    "prefix_cache": (False, "§3.2: pure self-attention over all tokens"),
     "num_inference_steps": (10, "authors; §3.1 a few Euler steps"),
     "time_beta_alpha": (1.5, "authors (π0): t ~ Beta(1.5, 1)"),
     "time_min": (0.001, "authors: t·0.999 + 0.001"),
@@ -163,7 +163,7 @@ def test_euler_steps_receding_horizon_and_inputs_built_from_the_defaults(tiny_sm
     assert all(
         isinstance(b, Block) and not hasattr(b, "cross_attn") for b in policy.model.head.blocks
     )  # concat
-    assert policy.model.head.context_attends_actions
+    assert not policy.model.head.prefix_cache
     dropouts = {m.p for m in policy.model.head.modules() if isinstance(m, torch.nn.Dropout)}
     assert dropouts == {0.1} and policy.model.head.blocks[0].attn.dropout == 0.1
     assert all(p.requires_grad for p in policy.model.vlm.parameters())  # not frozen

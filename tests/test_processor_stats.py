@@ -1,10 +1,12 @@
-"""Saved normalisation stats are checked wherever the processors load (issue 22, item 7).
+"""Saved normalisation stats are checked wherever the processors load (issue 22, item 7; issue 33, item 6).
 
-The (un)normalizer SimVLA saves keeps its stats in the pipeline JSON and checks them each time it is built,
-so LeRobot's own loaders (`make_pre_post_processors(pretrained_path=...)`, `PolicyProcessorPipeline.
-from_pretrained`, lerobot-train's fine-tuning overrides) refuse broken stats, naming the file. Checkpoints
-saved before that hold LeRobot's steps and a safetensors stats file: they load as before and are checked by
-`check_saved_processors` when the policy loads. Real LeRobot pipelines, saved to and loaded from disk.
+The (un)normalizer SimVLA saves keeps its stats where LeRobot keeps them, in the step's safetensors state
+file, and checks them whenever they reach it: from its constructor (the dataset's, lerobot-train's
+overrides) and from the state file (`load_state_dict`), so LeRobot's own loaders
+(`make_pre_post_processors(pretrained_path=...)`, `PolicyProcessorPipeline.from_pretrained`) refuse broken
+stats with the reason first. Two older formats still load and are checked: the checked steps with their
+stats in the pipeline JSON, and LeRobot's own steps (checked by `check_saved_processors` when the policy
+loads). Real LeRobot pipelines, saved to and loaded from disk.
 """
 
 import json
@@ -26,9 +28,14 @@ from safetensors.torch import load_file, save_file
 
 from lerobot_policy_simvla import SimVLAPolicy
 from lerobot_policy_simvla.checks import FIX_CONSTANT_STATE, FIX_SAVED_STATS
-from lerobot_policy_simvla.processor_simvla import check_saved_processors, make_simvla_pre_post_processors
+from lerobot_policy_simvla.processor_simvla import (
+    check_saved_processors,
+    load_stats_file,
+    make_simvla_pre_post_processors,
+)
 
 PRE, POST = "policy_preprocessor.json", "policy_postprocessor.json"
+STATE = {PRE: "policy_preprocessor_step_3.safetensors", POST: "policy_postprocessor_step_0.safetensors"}
 EPS = 1e-3  # not LeRobot's default, so a step that lost it would show
 g = torch.Generator().manual_seed(0)
 STATS = {  # float32 values with all mantissa bits in use: the JSON round trip must keep each bit
@@ -62,17 +69,22 @@ def _batch():
     }
 
 
-def _stats_of(spec: dict) -> dict:
-    """The stats the checked (un)normalizer step of a loaded pipeline JSON keeps in its config."""
-    step = next(s for s in spec["steps"] if s.get("class", "").endswith("normalizer_processor"))
-    return step["config"]["stats"]
+def _read_stats(file) -> dict:
+    return {k: {n: t.tolist() for n, t in v.items()} for k, v in load_stats_file(file).items()}
+
+
+def _write_stats(file, stats: dict) -> None:
+    flat = {f"{k}.{n}": torch.tensor(v, dtype=torch.float32) for k, s in stats.items() for n, v in s.items()}
+    save_file(flat, str(file))
 
 
 def _edit(file, fn):
+    """Edit the stats in the state file of `file`'s (un)normalizer."""
+
     def edit(path):
-        spec = json.loads((path / file).read_text())
-        fn(_stats_of(spec))
-        (path / file).write_text(json.dumps(spec))
+        stats = _read_stats(path / STATE[file])
+        fn(stats)
+        _write_stats(path / STATE[file], stats)
 
     return edit
 
@@ -92,11 +104,12 @@ CASES = {  # file edited, edit, what the message says (after the file's name)
 
 
 def _broken(saved, tmp_path, case):
+    """A copy of `saved` with `case`'s stats edit, its file, and the message LeRobot's loaders give."""
     file, fn, message = CASES[case]
     path = tmp_path / "broken"
     shutil.copytree(saved, path)
     _edit(file, fn)(path)
-    return path, file, f"{file}: .*{message}"
+    return path, file, f"^the stats file of {file}'s \\w+: .*{message}"
 
 
 @pytest.mark.parametrize("case", CASES)
@@ -154,10 +167,10 @@ def test_loading_the_policy_refuses_broken_saved_stats_reason_first(checkpoint, 
     """SimVLAPolicy.from_pretrained checks the saved stats before LeRobot's loader builds the steps, and
     lerobot-eval, lerobot-rollout, the policy server and a resume load the policy before the processors:
     their error is this one, not LeRobot's wrapper around it."""
-    path, file, message = _broken(checkpoint, tmp_path, case)
-    with pytest.raises(ValueError, match=message) as err:
+    path, file, _ = _broken(checkpoint, tmp_path, case)
+    with pytest.raises(ValueError, match=f"{STATE[file]}: .*{CASES[case][2]}") as err:
         SimVLAPolicy.from_pretrained(path)
-    assert_reason_first(str(err.value), file, *REASONS[case])
+    assert_reason_first(str(err.value), STATE[file], *REASONS[case])
 
 
 def test_lerobot_eval_of_broken_saved_stats_ends_with_the_reason(checkpoint, tiny_dataset, tmp_path):
@@ -169,16 +182,16 @@ def test_lerobot_eval_of_broken_saved_stats_ends_with_the_reason(checkpoint, tin
     )
     assert proc.returncode != 0
     last = proc.stderr.strip().splitlines()[-1]  # what a user reads: the raised error's line
-    assert last.startswith(f"ValueError: {file}: stats for 'observation.state'"), last[:600]
-    assert_reason_first(last, file, *REASONS["zero state std"])
+    assert last.startswith(f"ValueError: {path / STATE[file]}: stats for 'observation.state'"), last[:600]
+    assert_reason_first(last, STATE[file], *REASONS["zero state std"])
 
 
 @pytest.mark.parametrize("case", REASONS)
-def test_lerobots_own_loaders_chain_the_reason_after_the_steps_config(config, saved, tmp_path, case):
+def test_lerobots_own_loaders_refuse_broken_saved_stats_reason_first(config, saved, tmp_path, case):
     """`make_pre_post_processors(cfg, pretrained_path=...)` and `PolicyProcessorPipeline.from_pretrained`
-    called directly run no code of the plugin's before the step's constructor, and LeRobot re-raises any
-    error of a constructor as a ValueError that starts with the step's whole saved config
-    (`DataProcessorPipeline._instantiate_step`): the reason ends that message and is its `__cause__`."""
+    called directly run no code of the plugin's before the steps. LeRobot wraps a step constructor's error
+    after the step's whole saved config, but passes on `load_state_dict`'s as it is: the stats, checked
+    there, give their reason first."""
     path, file, _ = _broken(saved, tmp_path, case)
     for load in (
         lambda: make_pre_post_processors(config, pretrained_path=str(path)),
@@ -186,9 +199,22 @@ def test_lerobots_own_loaders_chain_the_reason_after_the_steps_config(config, sa
     ):
         with pytest.raises(ValueError) as err:
             load()
-        reason = str(err.value.__cause__)
-        assert str(err.value).endswith(reason)
-        assert_reason_first(reason, file, *REASONS[case])
+        assert_reason_first(str(err.value), file, *REASONS[case])
+
+
+def test_a_step_that_loaded_no_stats_refuses_its_first_call(config, saved, tmp_path):
+    """A pipeline JSON whose (un)normalizer names no state file builds without stats: LeRobot's step would
+    then pass the state through un-normalised; the checked one refuses at its first call."""
+    path = tmp_path / "no_state_file"
+    shutil.copytree(saved, path)
+    spec = json.loads((path / PRE).read_text())
+    del spec["steps"][3]["state_file"]
+    (path / PRE).write_text(json.dumps(spec))
+    pre = PolicyProcessorPipeline.from_pretrained(path, config_filename=PRE)
+    with pytest.raises(ValueError, match=f"^{PRE} .*loaded no stats.*'observation.state' .*are missing"):
+        pre(_batch())
+    with pytest.raises(ValueError, match=f"{PRE}: its \\(un\\)normalizer step names no stats file"):
+        check_saved_processors(path, config)
 
 
 def test_loading_imports_the_checked_steps_without_the_plugin_imported_first(saved, tmp_path):
@@ -200,13 +226,20 @@ def test_loading_imports_the_checked_steps_without_the_plugin_imported_first(sav
         f"PolicyProcessorPipeline.from_pretrained({str(path)!r}, config_filename={PRE!r})\n"
     )
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
-    assert proc.returncode != 0 and "policy_preprocessor.json: stats for 'observation.state'" in proc.stderr
+    assert (
+        proc.returncode != 0 and f"{PRE}'s normalizer_processor: stats for 'observation.state'" in proc.stderr
+    )
 
 
 def test_a_good_pipeline_round_trips_bit_identical_to_lerobots_steps(config, saved):
     """Loaded from disk, the checked steps give LeRobot's own steps' outputs, at the config's eps, bit for
-    bit; no stats file is written (the stats are in the JSON)."""
-    assert sorted(p.name for p in saved.iterdir()) == [POST, PRE]
+    bit; the stats are in the state files, as LeRobot's, not in the JSON."""
+    assert sorted(p.name for p in saved.iterdir()) == sorted([POST, PRE, *STATE.values()])
+    assert all(
+        "stats" not in step["config"]
+        for f in (PRE, POST)
+        for step in json.loads((saved / f).read_text())["steps"]
+    )
     ref_pre, ref_post = make_default_pre_post_processors(config, STATS)
     ref_pre.steps[3].eps = ref_post.steps[0].eps = EPS
     built = make_simvla_pre_post_processors(config, STATS)
@@ -290,3 +323,34 @@ def test_a_legacy_checkpoint_still_loads_and_is_checked_by_check_saved_processor
     save_file(state | {"observation.state.std": torch.zeros(8)}, str(broken / LEGACY_STATE))
     with pytest.raises(ValueError, match=f"{LEGACY_STATE}: stats for 'observation.state' have zero spread"):
         check_saved_processors(broken, config)
+
+
+# --- checkpoints saved while the checked steps kept the stats in the pipeline JSON ------------------------
+@pytest.fixture(scope="module")
+def json_stats(saved, tmp_path_factory):
+    """`saved` as the checked steps wrote it before the stats moved to the state file: in each JSON step."""
+    path = tmp_path_factory.mktemp("json_stats")
+    for file in (PRE, POST):
+        spec = json.loads((saved / file).read_text())
+        step = next(s for s in spec["steps"] if "state_file" in s)
+        step["config"]["stats"] = _read_stats(saved / step.pop("state_file"))
+        (path / file).write_text(json.dumps(spec))
+    return path
+
+
+def test_a_json_stats_checkpoint_still_loads_and_is_checked(config, saved, json_stats, tmp_path):
+    (pre, post), (ref_pre, ref_post) = (
+        make_pre_post_processors(config, pretrained_path=str(p)) for p in (json_stats, saved)
+    )
+    assert torch.equal(pre(_batch())["observation.state"], ref_pre(_batch())["observation.state"])
+    assert torch.equal(post(_batch()["action"]), ref_post(_batch()["action"]))
+    check_saved_processors(json_stats, config)
+    broken = tmp_path / "broken"
+    shutil.copytree(json_stats, broken)
+    spec = json.loads((broken / PRE).read_text())
+    spec["steps"][3]["config"]["stats"]["observation.state"]["std"] = [0.0] * 8
+    (broken / PRE).write_text(json.dumps(spec))
+    with pytest.raises(ValueError, match=f"{PRE}: stats for 'observation.state' have zero spread"):
+        check_saved_processors(broken, config)
+    with pytest.raises(ValueError, match="zero spread"):  # LeRobot's wrapper of the constructor's error
+        make_pre_post_processors(config, pretrained_path=str(broken))

@@ -34,6 +34,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from lerobot_policy_simvla.dataset_tools.libero.experiment import (
+    BIN,
     SUITE,
     eval_command,
     record_command,
@@ -71,6 +72,8 @@ DEFAULT = dict(
     record_steps=160,
     image=64,
 )
+SAVE_EVERY = 1000  # steps between a training's saves: what a stopped run loses
+RESUMED = "# resumed at step"  # the line train() writes into a training's log before a resumed part
 QUICK = DEFAULT | dict(tasks="0,1", demos=1, steps=4, batch_size=2, eval_episodes=1, episode_length=8)
 
 
@@ -128,13 +131,20 @@ def layout_identifies_task(dataset: Path) -> dict:
 
 def loss_curve(train_log: Path) -> list[tuple[int, float]]:
     """(step, loss) of every step lerobot-train logged: the mean over each log interval. The steps are counted
-    from the log frequency, since the log rounds them ("step:1K")."""
+    from the log frequency, since the log rounds them ("step:1K"); a resumed part counts on from its save
+    and replaces what the stopped part logged after it."""
     text = train_log.read_text()
-    losses = re.findall(r"\bloss:([0-9.]+)", text)  # not l1_loss, kld_loss
-    if not losses:
-        raise RuntimeError(f"{train_log} logs no loss: did lerobot-train run?")
     every = int(re.search(r"--log_freq=(\d+)", text).group(1))  # the command line heads the log
-    return [((i + 1) * every, float(loss)) for i, loss in enumerate(losses)]
+    parts = re.split(rf"^{RESUMED} (\d+)$", text, flags=re.M)  # [first part, save step, its part, ...]
+    curve = []
+    for start, part in zip([0, *map(int, parts[1::2])], parts[0::2], strict=True):
+        losses = re.findall(r"\bloss:([0-9.]+)", part)  # not l1_loss, kld_loss
+        curve = [p for p in curve if p[0] <= start] + [
+            (start + (i + 1) * every, float(x)) for i, x in enumerate(losses)
+        ]
+    if not curve:
+        raise RuntimeError(f"{train_log} logs no loss: did lerobot-train run?")
+    return curve
 
 
 def time_policy(checkpoint: Path, dataset: Path, batch_size: int, repeats: int) -> dict:
@@ -293,14 +303,29 @@ def lane_env(jobs: int) -> dict[str, str]:
 
 
 def train(run: Path, flags: list[str], dataset: Path, size: dict, log: Path, env: dict, steps: int) -> Path:
-    """lerobot-train into `run` (cached: a finished run's checkpoint is kept); returns the checkpoint."""
-    checkpoint = run / "checkpoints" / "last" / "pretrained_model"
-    if not checkpoint.exists():
-        if run.exists():  # a run that stopped: lerobot-train refuses an existing output dir without --resume
-            shutil.rmtree(run)
-        command = train_command([*flags, "--seed=1000"], REPO_ID, dataset, steps, size["batch_size"], run)
-        run_cli(command, log, prefix=f"[{run.name}] ", env=env)
-    return checkpoint
+    """lerobot-train into `run`, saving every SAVE_EVERY steps, and returns the checkpoint. Cached: a finished
+    run is kept, and one that stopped resumes from its last save (`--resume=true`, its log continued)."""
+    last = run / "checkpoints" / "last"
+    saved = (
+        json.loads((last / "training_state" / "training_step.json").read_text())["step"]
+        if last.exists()
+        else 0
+    )
+    if saved < steps:
+        prefix = f"[{run.name}] "
+        if saved:
+            with open(log, "a") as f:
+                f.write(f"{RESUMED} {saved}\n")  # loss_curve's marker
+            resume = [str(BIN / "lerobot-train"), f"--config_path={last}/pretrained_model/train_config.json"]
+            run_cli([*resume, "--resume=true"], log, prefix, env, append=True)
+        else:
+            shutil.rmtree(run, ignore_errors=True)  # lerobot-train refuses an existing output dir
+            save = [f"--save_freq={min(steps, SAVE_EVERY)}"]
+            command = train_command(
+                [*flags, "--seed=1000"], REPO_ID, dataset, steps, size["batch_size"], run, save
+            )
+            run_cli(command, log, prefix, env)
+    return last / "pretrained_model"
 
 
 def evaluate(

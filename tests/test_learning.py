@@ -25,6 +25,20 @@ def test_wilson_interval_matches_the_closed_form():
     assert lo < 3 / 40 < hi
 
 
+def test_a_resumed_trainings_loss_curve_continues_from_its_save(tmp_path):
+    """A training that stopped after logging past its last save resumes from that save (train() marks it in
+    the log): the curve keeps the first part up to the save, then the resumed part, each step once."""
+    first = "".join(f"step:{s} loss:{s / 1000}\n" for s in range(100, 1500, 100))  # stopped after 1400
+    resumed = "".join(f"step:{s} loss:{s / 100}\n" for s in range(1100, 1300, 100))
+    log = tmp_path / "train.log"
+    log.write_text(
+        f"$ lerobot-train --log_freq=100\n{first}{learning.RESUMED} 1000\n$ lerobot-train\n{resumed}"
+    )
+    curve = learning.loss_curve(log)
+    assert [s for s, _ in curve] == list(range(100, 1300, 100))
+    assert dict(curve)[1000] == 1.0 and dict(curve)[1100] == 11.0  # the resumed part's, not the stopped one's
+
+
 @contextlib.contextmanager
 def offline_home(out):
     """HOME, LIBERO's config and the HF caches inside `out`, offline."""

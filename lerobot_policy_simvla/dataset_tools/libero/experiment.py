@@ -16,11 +16,13 @@ BIN = Path(sys.executable).parent
 SUITE = "libero_spatial"
 
 
-def run_cli(cmd: list[str], log: Path, prefix: str = "", env: dict[str, str] | None = None) -> None:
-    """Run a command, keep its full log and stream its progress lines (training steps, success rates,
-    recorded demos); exits with the log's tail when it fails."""
+def run_cli(
+    cmd: list[str], log: Path, prefix: str = "", env: dict[str, str] | None = None, append: bool = False
+) -> None:
+    """Run a command, keep its full log (`append`: after what the log holds) and stream its progress lines
+    (training steps, success rates, recorded demos); exits with the log's tail when it fails."""
     print(f"{prefix}$ {' '.join(cmd)}", flush=True)
-    with open(log, "w") as f:
+    with open(log, "a" if append else "w") as f:
         f.write(f"$ {' '.join(cmd)}\n")
         f.flush()
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)

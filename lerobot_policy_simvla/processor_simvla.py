@@ -107,7 +107,7 @@ def check_saved_processors(directory: Path, config: SimVLAConfig) -> None:
     naming the file they are in. A checkpoint saved before the checked steps holds LeRobot's own
     (un)normalizer, which loads its state file unchecked: it is checked the same way."""
     features = {**config.input_features, **config.output_features}
-    checked = {f"{c.__module__}.{c.__name__}" for c in (normalizer_processor, unnormalizer_processor)}
+    names = (normalizer_processor.__name__, unnormalizer_processor.__name__)  # LeRobot's registry names too
     for pipeline in (POLICY_PREPROCESSOR_DEFAULT_NAME, POLICY_POSTPROCESSOR_DEFAULT_NAME):
         spec_file = Path(directory) / f"{pipeline}.json"
         if not spec_file.is_file():
@@ -117,11 +117,8 @@ def check_saved_processors(directory: Path, config: SimVLAConfig) -> None:
         except (json.JSONDecodeError, KeyError) as e:
             raise ValueError(f"{spec_file} is not a processor pipeline file ({e}): re-download it") from e
         for step in steps:
-            if step.get("class") not in checked and step.get("registry_name") not in (
-                "normalizer_processor",
-                "unnormalizer_processor",
-            ):
-                continue
+            if (step.get("registry_name") or step.get("class", "").rsplit(".", 1)[-1]) not in names:
+                continue  # a step with no stats
             saved = step.get("config", {})
             stats, source = saved_stats(spec_file, step)
             own = {k: features[k] for k in saved.get("features", features) if k in features}

@@ -79,9 +79,11 @@ def main(argv=None):
     parser.add_argument("--skip-train", action="store_true")
     parser.add_argument(
         "--precisions",
-        default="fp32,bf16",
-        choices=["fp32", "fp32,bf16"],  # the table's build facts come from the fp32 rows
-        help="inference precisions to run (fp32 alone on a CPU without bf16 units, where bf16 takes hours)",
+        default="native",
+        choices=["native", "fp32", "fp32,bf16"],  # the table's build facts come from the fp32 rows
+        help="precisions of the inference, training and memory jobs; native (default): fp32, and bf16 where "
+        "the device computes it natively (the rule of --policy.dtype=auto: a CPU without bf16 units "
+        "emulates it, and its bf16 rows take hours)",
     )
     parser.add_argument(
         "--rows", default=None, help="comma-separated row labels to run (default: all; SmolVLA always runs)"
@@ -129,6 +131,7 @@ def main(argv=None):
         parser.error("--device cuda: no CUDA device visible")
     if args.memory_options and args.skip_train:
         parser.error("--memory-options only trains: drop --skip-train")
+    precisions, skipped = common.precisions_to_run(args.precisions, args.device)
     repeats = args.repeats or (1 if args.quick else 5)
     steps, warmup = args.train_steps or (1 if args.quick else 2), not args.quick
     labels = [lb for lb in [*SIMVLA_VARIANTS, *BASELINES] if lb not in CUDA_ONLY or args.device == "cuda"]
@@ -149,12 +152,12 @@ def main(argv=None):
         jobs = [("SimVLA-S", "fp32", ()), ("SmolVLA", "fp32", ())]
         not_trained = {lb: "--quick" for lb in labels if lb not in ("SimVLA-S", "SmolVLA")}
     else:
-        jobs = [(lb, p, ()) for p in ("fp32", "bf16") for lb in labels if lb not in not_trained]
+        jobs = [(lb, p, ()) for p in precisions for lb in labels if lb not in not_trained]
     if args.memory_options:
         combos = [
             c for k in range(len(MEMORY_OPTIONS) + 1) for c in itertools.combinations(MEMORY_OPTIONS, k)
         ]
-        jobs = [(PAPER_DEFAULT, p, c) for p in ("fp32", "bf16") for c in combos]
+        jobs = [(PAPER_DEFAULT, p, c) for p in precisions for c in combos]
     t0 = time.perf_counter()
 
     def log(msg):
@@ -162,6 +165,12 @@ def main(argv=None):
 
     info = common.machine_info(args.device)
     log(f"machine: {info}")
+    if skipped:  # named with the GEMM rates that justify it, measured small (an emulated bf16 2048³ is slow)
+        rates = inference.gemm_gflops(args.device, 256, ("fp32", "bf16"))
+        fp32, bf16 = (rates[p]["best"] for p in ("fp32", "bf16"))
+        skipped = f"{skipped}; GEMM 256³: fp32 {fp32:.1f} GFLOP/s, bf16 {bf16:.1f} GFLOP/s"
+        info["skipped"] = skipped
+        log(f"skipped: {skipped}")
     with tempfile.TemporaryDirectory(prefix="simvla_bench_") as tmp:
         tmp = Path(tmp)
         assets = common.build_assets(tmp)
@@ -181,7 +190,6 @@ def main(argv=None):
             measured = {"rollout": {" ".join(k): v for k, v in results.items()}}
         else:
             gemm_n = 256 if args.tiny else 2048  # a bf16 2048³ GEMM takes minutes on a CPU without bf16 units
-            precisions = args.precisions.split(",")
             gemm_start = inference.gemm_gflops(args.device, gemm_n, precisions)
             log(f"GEMM 2048³: {gemm_start}")
             train = training.run_training(jobs, args.device, assets, steps, warmup, args.mem_cap_gb, tmp, log)

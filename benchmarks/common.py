@@ -13,6 +13,8 @@ from pathlib import Path
 
 import torch
 
+from lerobot_policy_simvla.precision import probe_hardware
+
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
@@ -199,6 +201,17 @@ def watch_rss(cap_gb: float, res: dict, out: Path) -> None:
     threading.Thread(target=watch, daemon=True).start()
 
 
+def precisions_to_run(asked: str, device: str) -> tuple[list[str], str | None]:
+    """The precisions of every job, and what was skipped and why: "native" is fp32, plus bf16 where the
+    device computes it natively (precision.py's rule, as --policy.dtype=auto)."""
+    if asked != "native":
+        return asked.split(","), None
+    native, why = probe_hardware(device).native_bf16()
+    if native:
+        return ["fp32", "bf16"], None
+    return ["fp32"], f"bf16 rows ({probe_hardware(device)}: {why}; --precisions fp32,bf16 runs them anyway)"
+
+
 def machine_info(device) -> dict:
     info = {
         "python": platform.python_version(),
@@ -217,4 +230,5 @@ def machine_info(device) -> dict:
         info["mem_total_gb"] = round(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30, 1)
     if device.startswith("cuda"):
         info["gpu"] = torch.cuda.get_device_name()
+    info["bf16_native"] = probe_hardware(device).native_bf16()  # (bool, the capability that says so)
     return info

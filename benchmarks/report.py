@@ -113,9 +113,10 @@ def _peak(device) -> str:
 def memory_report(train, info, device, steps, warmup) -> str:
     return (
         f"\nTraining memory options, {PAPER_DEFAULT} (paper defaults), batch {TRAIN_BATCH}, device "
-        f"{device}, {info['cpu']}, torch {info['torch']}; median of {steps} step(s)"
+        f"{device}, {machine_label(info)}, torch {info['torch']}; median of {steps} step(s)"
         f"{' after 1 warm-up' if warmup else ''}, one subprocess per row; peak mem = {_peak(device)}\n"
         + memory_table(train)
+        + (f"\nnot run: {info['skipped']}" if "skipped" in info else "")
     )
 
 
@@ -132,7 +133,8 @@ def speed_report(rows, train, gemm, labels, info, device, repeats, steps, warmup
     lines = [
         f"\nSimVLA vs SmolVLA vs X-VLA — random weights, real sizes, 2 views × {IMAGE_SIZE} px, batch 1 "
         f"inference, device {device}",
-        f"machine: {info['cpu']}, {info['cores']} cores, torch {info['torch']} ({info['threads']} threads)"
+        f"machine: {machine_label(info)}, {info['cores']} cores, torch {info['torch']} "
+        f"({info['threads']} threads)"
         + (f", {info['gpu']}" if "gpu" in info else "")
         + f"; load avg start {info['load_avg_start'][0]:.1f}, end {info['load_avg_end'][0]:.1f}",
         "GEMM 2048³ ceiling (best of start/end): "
@@ -154,7 +156,7 @@ def speed_report(rows, train, gemm, labels, info, device, repeats, steps, warmup
         + (
             "; ".join(dict.fromkeys(f"{lb.split()[0]}: {rows[lb]['bf16_mode']}" for lb in labels))
             if "bf16" in gemm
-            else "not run (--precisions fp32)"
+            else f"not run: {info.get('skipped', '--precisions fp32')}"
         )
         + ". Training bf16 = torch.autocast (as lerobot-train with --policy.dtype=bfloat16); "
         "X-VLA also casts its weights.",
@@ -169,3 +171,9 @@ def speed_report(rows, train, gemm, labels, info, device, repeats, steps, warmup
     if not_trained:
         lines.append("training not run (—): " + "; ".join(f"{lb}: {why}" for lb, why in not_trained.items()))
     return "\n".join(lines)
+
+
+def machine_label(info: dict) -> str:
+    """The CPU's model and whether it computes bf16 natively: every CPU figure is labelled with both."""
+    native, why = info["bf16_native"]
+    return f"{info['cpu']} (bf16 {'native' if native else 'not native'}: {why})"

@@ -16,7 +16,7 @@ num_machines: 1
 num_processes: 8
 machine_rank: 0
 main_training_function: main
-mixed_precision: bf16  # lerobot-train overrides this with --policy.dtype (SimVLA default: bfloat16)
+mixed_precision: bf16  # used as is with SimVLA's default --policy.dtype=auto; an explicit one overrides it
 use_cpu: false
 rdzv_backend: static
 same_network: true

@@ -17,7 +17,10 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-from .compat import nested_compile_region
+# torch >= 2.8: the compiled sample_actions compiles the velocity once and reuses it for every Euler step.
+# torch 2.7 lacks it: the velocity stays a plain method there, and torch.compile unrolls the Euler steps (the
+# same actions, a longer compile).
+nested_compile_region = getattr(torch.compiler, "nested_compile_region", lambda fn: fn)
 
 
 def time_embedding(t: torch.Tensor, dim: int, max_period: float = 100.0) -> torch.Tensor:

@@ -69,7 +69,10 @@ CHOICES = {
     "resize_interpolation": (("bilinear", "bicubic"), "'bilinear' or 'bicubic'"),
     "conditioning": (CONDITIONING_MODES, f"one of {CONDITIONING_MODES}"),
     "scheduler": (("none", "cosine"), "'none' or 'cosine'"),
-    "dtype": (("bfloat16", "float16", "float32"), "'bfloat16', 'float16' or 'float32'"),
+    "dtype": (
+        ("auto", "bfloat16", "float32"),
+        "'auto' (bf16 where the device computes it natively), 'bfloat16' or 'float32'",
+    ),
 }
 OPTIONAL = {"task_segment", "authors_resize_via", "noise_seed", "train_seed"}
 
@@ -108,6 +111,13 @@ def check_config(c) -> None:
     for name, (lo, lo_open, hi, expected) in REALS.items():
         if not is_real(getattr(c, name), lo, lo_open, hi):
             raise invalid(name, expected)
+    if c.dtype == "float16":
+        raise ValueError(
+            "dtype='float16' is not a policy precision: fp16 trains with a loss scaler, which only "
+            "accelerate provides. Keep --policy.dtype=auto and open accelerate's fp16 autocast, which the "
+            "policy honours: --accelerator.mixed_precision=fp16 on LeRobot main, `accelerate launch "
+            "--mixed_precision fp16` on LeRobot 0.6.1"
+        )
     for name, (choices, expected) in CHOICES.items():
         if getattr(c, name) not in choices:
             raise invalid(name, expected)

@@ -118,11 +118,14 @@ class SimVLAConfig(PreTrainedConfig):
     scheduler_decay_lr: float = 0.0  # cosine only: final lr
     vlm_freeze_steps: int = 0  # authors train only the action encoder/decoder for their first 1000 steps
     train_seed: int | None = 0  # training noise/dropout seeded per step, so --resume continues exactly
-    dtype: str = "bfloat16"  # T7: bf16 mixed precision in training (autocast in the policy's forward)
+    # T7: bf16 mixed precision in training (autocast in the policy's forward). "auto": bf16 where the device
+    # computes it natively, fp32 elsewhere (precision.py; it reads the hardware, unlike EO1's "auto").
+    dtype: str = "auto"
 
     # --- speed / memory (same math) ------------------------------------------------------------------
-    # bf16 inference: the weights are cast once, when the policy is built or loaded; it then neither trains
-    # nor saves (the fp32 weights are gone). Matmul inputs (noise, state, time embedding) run under autocast.
+    # bf16 inference where the device computes bf16 natively (elsewhere the weights stay fp32, logged): the
+    # weights are cast once, when the policy is built or loaded; it then neither trains nor saves (the fp32
+    # weights are gone). Matmul inputs (noise, state, time embedding) run under autocast.
     inference_bf16: bool = False
     compile_model: bool = False  # torch.compile views → actions in one graph (rollout --use_torch_compile)
     cuda_graph: bool = False  # CUDA only: each Euler step replays the head's velocity from a CUDA graph

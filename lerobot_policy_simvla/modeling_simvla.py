@@ -33,11 +33,21 @@ from .checkpoint import (
     resolve_checkpoint_dir,
     vlm_dir_of,
 )
-from .checks import batch_layout, check_batch, check_noise, check_rtc, check_same_model, check_values
+from .checks import (
+    batch_layout,
+    check_batch,
+    check_noise,
+    check_rtc,
+    check_same_model,
+    check_tasks,
+    check_values,
+    instruction_text,
+)
 from .compat import install_lerobot_patches, save_base_policy
 from .configuration_simvla import SimVLAConfig
 from .cuda_graph import CUDAGraphed
 from .embodiment import adapt_weights, follow_the_dataset, is_fine_tune
+from .precision import TrainingPrecision, inference_weights_bf16, probe_hardware
 from .processor_simvla import check_saved_processors
 from .vlm import (
     InstructionTokens,
@@ -201,7 +211,11 @@ class SimVLAPolicy(PreTrainedPolicy):
         source = vlm_dir or config.vlm_model_name
         vlm, self.vlm_config = load_backbone(source, load_weights=config.load_vlm_weights and vlm_dir is None)
         vlm.check_image_size(config.image_size)
-        self.instruction_tokens = InstructionTokens(load_tokenizer(source), config)
+        self.instruction_tokens = InstructionTokens(
+            load_tokenizer(source),
+            config.tokenizer_max_length,
+            lambda tasks, n: [instruction_text(config, task) for task in check_tasks(config, tasks, n)],
+        )
         self.model = SimVLA(config, vlm)
         # Every save of this config (the policy's, LeRobot main's DCP-only and PEFT checkpoints) writes vlm/.
         config.vlm_config_and_tokenizer = (self.vlm_config, self.instruction_tokens.tokenizer)
@@ -219,10 +233,16 @@ class SimVLAPolicy(PreTrainedPolicy):
         self.register_load_state_dict_post_hook(lambda policy, _: setattr(policy, "_passes", None))
         self._trains_outside_freeze: set[str] | None = None  # recorded at the first training forward
         self._optimizer_has_vlm_group = False  # get_optim_params was called
-        self._warned_vlm_lr = self._announced_precision = False
-        # bf16 inference (inference_bf16), decided here once: the weights are cast for good (an fp32 state
-        # dict loaded next is rounded on the way in) and the policy refuses to train or save.
-        self.inference_only = config.inference_bf16
+        self._warned_vlm_lr = False
+        self.training_precision = TrainingPrecision(config)  # dtype (T7), by the rule of precision.py
+        # bf16 inference (inference_bf16), decided here once by the same rule: where bf16 is native the
+        # weights are cast for good (an fp32 state dict loaded next is rounded on the way in) and the policy
+        # refuses to train or save; elsewhere they stay fp32.
+        self.inference_only, said = inference_weights_bf16(
+            config.inference_bf16, probe_hardware(config.device)
+        )
+        if said:
+            logger.info(said)
         if self.inference_only:
             self.model.to(torch.bfloat16).requires_grad_(False)
         # The tensors-to-actions function; compile_model compiles it (inductor, static shapes), and frozen
@@ -275,7 +295,7 @@ class SimVLAPolicy(PreTrainedPolicy):
         """Flow-matching loss; in training, with the freeze schedule and the per-step RNG applied."""
         self._refuse_if_inference_only("train")
         inputs = self.prepare_inputs(batch, targets=True)
-        with self._training_precision(inputs.state.device):
+        with self.training_precision.autocast(inputs.state.device):
             if not self.training:
                 loss = self.model.loss(inputs, inputs.actions, inputs.action_is_pad, reduction)
             else:
@@ -285,7 +305,7 @@ class SimVLAPolicy(PreTrainedPolicy):
                     loss = self.model.loss(inputs, inputs.actions, inputs.action_is_pad, reduction)
                 self.training_forward_passes += 1
                 self._passes = self._forward_passes() + 1
-        return loss, {}  # lerobot-train logs the loss it is returned (reading it is the step's one sync)
+        return loss, {}
 
     def predict_action_chunk(
         self,
@@ -369,24 +389,6 @@ class SimVLAPolicy(PreTrainedPolicy):
         return split(action, self.config.action_layout or [("action", self.config.action_dim)])
 
     # --- training schedule -----------------------------------------------------------------------------
-    def _training_precision(self, device: torch.device):
-        """`dtype` (T7: bf16) as autocast around the loss. LeRobot 0.6.1's lerobot-train turns policy.dtype
-        into accelerate's autocast; LeRobot main reads --accelerator.mixed_precision instead (default "no").
-        So the policy opens the autocast itself when none is active: bf16 on both, and an outer autocast
-        (accelerate's, a user's) is left as it is."""
-        dtype = self.config.dtype
-        if dtype == "float32" or torch.is_autocast_enabled(device.type):
-            return contextlib.nullcontext()
-        if dtype == "float16":
-            raise ValueError(
-                "dtype=float16 trains with a loss scaler, which only accelerate provides: on LeRobot main "
-                "pass --accelerator.mixed_precision=fp16 too (or use --policy.dtype=bfloat16, the default)"
-            )
-        if not self._announced_precision:
-            logger.info("SimVLA computes its loss under bf16 autocast (policy.dtype=bfloat16)")
-            self._announced_precision = True
-        return torch.autocast(device.type, dtype=torch.bfloat16)
-
     @contextlib.contextmanager
     def _step_rng(self):
         """Fork the global RNG and seed it from (train_seed, forward count, rank): noise, t and dropout of

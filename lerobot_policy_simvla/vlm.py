@@ -9,6 +9,7 @@ tokenizer saved in every checkpoint (vlm/), so train and eval cannot preprocess 
 """
 
 import logging
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -17,8 +18,6 @@ import torch.nn.functional as F
 from PIL import Image
 from torch import Tensor, nn
 from transformers import AutoConfig, AutoModel, AutoTokenizer, PretrainedConfig, PreTrainedModel
-
-from .checks import check_tasks, instruction_text
 
 logger = logging.getLogger(__name__)
 
@@ -169,39 +168,42 @@ def load_tokenizer(source: str | Path):
 
 class InstructionTokens:
     """Instructions → (ids, mask) (B, L) on the device: each distinct instruction is tokenised once, and a
-    batch of them goes to the device once, so the chunks of an episode copy nothing from the host."""
+    batch of them goes to the device once, so the chunks of an episode copy nothing from the host.
+    `texts(tasks, batch_size)` turns a batch's task field into one instruction text per sample: the caller's
+    rules and checks (the policy's: checks.py), run once per distinct task field."""
 
-    def __init__(self, tokenizer, config):
-        self.tokenizer, self.config = tokenizer, config
+    def __init__(self, tokenizer, max_length: int, texts: Callable[[object, int], list[str]]):
+        self.tokenizer, self.max_length, self.texts = tokenizer, max_length, texts
         self._encoded: dict[str, tuple[list[int], list[int]]] = {}
         self._last: tuple = (None, None, None)  # (tasks, batch size, device), ids, mask of the last batch
 
     def __call__(self, tasks, batch_size: int, device) -> tuple[Tensor, Tensor]:
         key = (tasks if tasks is None or isinstance(tasks, str) else tuple(tasks), batch_size, device)
         if self._last[0] != key:
-            ids, masks = zip(
-                *[self.encode(t) for t in check_tasks(self.config, tasks, batch_size)], strict=True
-            )
+            ids, masks = zip(*[self.encode(t) for t in self.texts(tasks, batch_size)], strict=True)
             ids = torch.tensor(ids, device=device)
             self._last = (key, ids, torch.tensor(masks, device=device, dtype=torch.bool))
         return self._last[1], self._last[2]
 
-    def encode(self, task: str) -> tuple[list[int], list[int]]:
-        """One task string padded or truncated to tokenizer_max_length (a truncation is logged once)."""
-        if task not in self._encoded:
-            text, length = instruction_text(self.config, task), self.config.tokenizer_max_length
+    def encode(self, text: str) -> tuple[list[int], list[int]]:
+        """One instruction padded or truncated to max_length tokens (a truncation is logged once)."""
+        if text not in self._encoded:
             # One call: the first row is the padded/truncated encoding, any further row is what was cut off.
             enc = self.tokenizer(
-                text, padding="max_length", truncation=True, max_length=length, return_overflowing_tokens=True
+                text,
+                padding="max_length",
+                truncation=True,
+                max_length=self.max_length,
+                return_overflowing_tokens=True,
             )
             if len(enc["input_ids"]) > 1:
                 logger.warning(
                     "instruction %r is longer than tokenizer_max_length=%d tokens and was truncated",
                     text,
-                    length,
+                    self.max_length,
                 )
-            self._encoded[task] = (enc["input_ids"][0], enc["attention_mask"][0])
-        return self._encoded[task]
+            self._encoded[text] = (enc["input_ids"][0], enc["attention_mask"][0])
+        return self._encoded[text]
 
 
 def image_stats(config) -> tuple[Tensor, Tensor]:

@@ -87,6 +87,9 @@ if not info["lerobot_policy_simvla"]:
     problems.append("lerobot_policy_simvla is not installed (scripts/gpu_bundle.sh)")
 if not info["cuda_available"] and os.environ["DRY_RUN"] != "1":
     problems.append("no CUDA device visible")
+if info["lerobot_policy_simvla"]:  # what --policy.dtype=auto trains in on this device (docs/precision.md)
+    from lerobot_policy_simvla.precision import choose_precision, probe_hardware
+    info["precision_auto"] = choose_precision("auto", probe_hardware(os.environ["DEVICE"])).log
 info["problems"] = problems
 open(sys.argv[1], "w").write(json.dumps(info, indent=1))
 print(json.dumps(info, indent=1))

@@ -48,6 +48,18 @@ def assert_pinned(actual: torch.Tensor, file: Path, key: str) -> None:
         assert diff <= 1e-5, f"{key} differs from {file.name} (pinned on {pinned_on}) by {diff}"
 
 
+@pytest.fixture
+def bf16_native(monkeypatch):
+    """For the tests of the bf16 inference path on any CPU: the policy's hardware probe reports AMX, so
+    `inference_bf16` casts the weights (precision.py), which a CPU without bf16 units then runs emulated:
+    slow at real size, a few seconds at the tests' size."""
+    from lerobot_policy_simvla import modeling_simvla
+    from lerobot_policy_simvla.precision import Hardware
+
+    amx = Hardware("cpu", "a CPU with AMX, as the test says", cpu_isa="AVX512", cpu_amx=True)
+    monkeypatch.setattr(modeling_simvla, "probe_hardware", lambda device: amx)
+
+
 @pytest.fixture(scope="session")
 def tiny_smolvlm(tmp_path_factory) -> Path:
     from lerobot_policy_simvla.tools.offline_vlm import build_tiny_smolvlm

@@ -48,6 +48,7 @@ def rtc_distances(policy: SimVLAPolicy, delay: int) -> tuple[float, float]:
     [{}, {"compile_model": True}, {"compile_model": True, "inference_bf16": True}],
     ids=["eager", "compiled_model", "compiled_model_bf16"],  # the mutation run deselects "compiled_model"
 )
+@pytest.mark.usefixtures("bf16_native")
 def test_rtc_guidance_pulls_the_delayed_actions_onto_the_leftover(tiny_smolvlm, fast):
     policy = tiny_policy(tiny_smolvlm, **fast)
     assert policy.supports_rtc()

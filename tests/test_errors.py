@@ -254,7 +254,7 @@ def test_the_batchs_own_task_wins_over_default_task_and_pad_flags_are_no_cameras
     policy = SimVLAPolicy(make_config(tiny_smolvlm, default_task="stack the blocks"))
     batch = make_batch() | {"observation.images.image_is_pad": torch.zeros(2, dtype=torch.bool)}
     ids = policy.prepare_inputs(batch).input_ids
-    assert ids[0].tolist() == policy.instruction_tokens.encode(batch["task"][0])[0]
+    assert ids[0].tolist() == policy.instruction_tokens.encode(batch["task"][0])[0]  # not default_task's
 
 
 def test_task_segments_and_the_default_task(tiny_smolvlm):
@@ -263,7 +263,7 @@ def test_task_segments_and_the_default_task(tiny_smolvlm):
 
     def tokens(config_overrides, task):
         policy = SimVLAPolicy(make_config(tiny_smolvlm, **config_overrides))
-        return policy.instruction_tokens.encode(task)
+        return policy.instruction_tokens(task, 1, "cpu")[0].tolist()
 
     english = tokens({}, "put it on the plate")
     for segment in (-1, 1):
@@ -397,7 +397,11 @@ def test_identity_normalization_needs_no_stats_on_purpose(tiny_smolvlm):
         ({"optimizer_lr": 0.0}, r"optimizer_lr=0.0 is invalid"),
         ({"head_max_len": 10}, r"head_max_len=10 is invalid"),
         ({"camera_keys": []}, r"camera_keys=\[\] is invalid"),
-        ({"dtype": "float8"}, r"dtype='float8' is invalid"),
+        ({"dtype": "float8"}, r"dtype='float8' is invalid: expected 'auto'"),
+        (
+            {"dtype": "float16"},
+            r"dtype='float16' is not a policy precision.*--accelerator.mixed_precision=fp16",
+        ),
         ({"image_mean": 0.5}, r"image_mean=0.5 is invalid"),  # a rule that raises (len of a float) refuses
     ],
 )

@@ -34,6 +34,7 @@ def plain_and_fast_actions(vlm, **flags):
     return plain.predict_action_chunk(batch, noise=noise), fast.predict_action_chunk(batch, noise=noise)
 
 
+@pytest.mark.usefixtures("bf16_native")
 def test_bf16_inference_matches_fp32_within_bf16_tolerance(tiny_smolvlm):
     a, b = plain_and_fast_actions(tiny_smolvlm, inference_bf16=True)
     assert b.dtype == torch.float32
@@ -41,6 +42,7 @@ def test_bf16_inference_matches_fp32_within_bf16_tolerance(tiny_smolvlm):
     assert torch.allclose(a, b, atol=0.1, rtol=0.05), (a - b).abs().max()
 
 
+@pytest.mark.usefixtures("bf16_native")
 def test_bf16_weights_are_cast_once_and_stay_near_the_autocast_path(tiny_smolvlm):
     """The switch casts the weights when the policy is built instead of autocasting fp32 weights every chunk;
     an fp32 state dict loaded afterwards is rounded on the way in."""
@@ -64,6 +66,7 @@ def test_bf16_weights_are_cast_once_and_stay_near_the_autocast_path(tiny_smolvlm
     assert (cast - autocast).abs().max() <= 0.05, (cast - autocast).abs().max()
 
 
+@pytest.mark.usefixtures("bf16_native")
 def test_bf16_inference_refuses_training_and_saving(tiny_smolvlm, tmp_path):
     policy = SimVLAPolicy(make_config(tiny_smolvlm, inference_bf16=True))
     with pytest.raises(ValueError, match="cannot train: it was built with inference_bf16=True"):
@@ -95,6 +98,7 @@ def test_compiled_model_sees_weights_updated_in_place(tiny_smolvlm):
     assert torch.allclose(a, b, atol=1e-5), (a - b).abs().max()
 
 
+@pytest.mark.usefixtures("bf16_native")
 def test_compiled_model_on_frozen_bf16_weights_matches_eager_bf16(tiny_smolvlm):
     """bf16 + compile_model: inductor folds the inference-only weights in (freezing); same actions."""
     eager = plain_and_fast_actions(tiny_smolvlm, inference_bf16=True)[1]

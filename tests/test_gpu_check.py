@@ -51,6 +51,7 @@ def test_dry_run_runs_every_stage_and_records_each(tmp_path):
 
     env = json.loads((out / "1_env.json").read_text())
     assert env["problems"] == [] and env["cuda_available"] is False and env["lerobot_policy_simvla"]
+    assert env["precision_auto"].startswith("SimVLA trains ") and "on cpu (" in env["precision_auto"]
     tests_log = (out / "2_cuda_tests.log").read_text()
     # pytest's closing line: the 5 CUDA-graph and 3 bf16/compiled tests skipped, none ran
     assert re.search(r"^8 skipped, \d+ deselected", tests_log, re.M), tests_log[-2000:]

@@ -73,6 +73,7 @@ def test_with_rtc_lerobots_loop_makes_one_time_tensor_per_euler_step(tiny_smolvl
 
 
 @pytest.mark.parametrize("bf16", [False, True], ids=["fp32", "bf16"])
+@pytest.mark.usefixtures("bf16_native")
 def test_the_own_euler_loop_gives_lerobots_actions_bit_for_bit(tiny_smolvlm, bf16):
     policy = SimVLAPolicy(make_config(tiny_smolvlm, inference_bf16=bf16)).eval()
     inputs, noise = policy.prepare_inputs(make_batch()), torch.randn(2, 10, 7)
@@ -83,6 +84,7 @@ def test_the_own_euler_loop_gives_lerobots_actions_bit_for_bit(tiny_smolvlm, bf1
     assert torch.equal(ours, theirs)
 
 
+@pytest.mark.usefixtures("bf16_native")
 def test_the_constants_stay_float32_and_out_of_the_checkpoint(tiny_smolvlm):
     policy = SimVLAPolicy(make_config(tiny_smolvlm, inference_bf16=True))
     constants = dict(policy.model.constants.named_buffers())

@@ -181,39 +181,35 @@ def test_building_a_policy_wraps_mains_card_function_once(tiny_smolvlm):
     assert train_utils.generate_model_card is card
 
 
-# --- training precision: dtype=bfloat16 trains in bf16 on both ------------------------------------------
-def linear_output_dtypes(policy: SimVLAPolicy, batch: dict) -> set[torch.dtype]:
-    dtypes, hooks = set(), []
-    for module in policy.modules():
-        if isinstance(module, torch.nn.Linear):
-            hooks.append(module.register_forward_hook(lambda m, i, out: dtypes.add(out.dtype)))
-    try:
-        loss, _ = policy.forward(batch)
-    finally:
-        for h in hooks:
-            h.remove()
-    assert loss.dtype == torch.float32 and torch.isfinite(loss)
-    return dtypes
-
-
-@pytest.mark.parametrize(("dtype", "expected"), [("bfloat16", torch.bfloat16), ("float32", torch.float32)])
-def test_forward_runs_its_matmuls_in_the_configs_dtype_without_an_outer_autocast(
-    tiny_smolvlm, dtype, expected
+def test_a_policy_makes_lerobot_read_the_action_chunk_by_column_with_the_same_items(
+    tiny_dataset, tiny_smolvlm, monkeypatch
 ):
-    """LeRobot main's lerobot-train opens no autocast (--accelerator.mixed_precision defaults to "no"): the
-    policy's own forward must honour dtype, or the default would silently train in fp32."""
-    assert not torch.is_autocast_enabled("cpu")
-    policy = SimVLAPolicy(make_config(tiny_smolvlm, dtype=dtype)).train()
-    assert linear_output_dtypes(policy, make_batch()) == {expected}
+    """compat.read_delta_frames_by_column (lerobot #4392): after a policy is built, a sample of an image
+    dataset equals LeRobot's own, and its action chunk's frames no longer decode their camera images."""
+    from lerobot.datasets import io_utils
+    from lerobot.datasets.dataset_reader import DatasetReader
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    decoded = []
+    decode = io_utils.pil_to_chw_tensor
+    monkeypatch.setattr(io_utils, "pil_to_chw_tensor", lambda img: decoded.append(1) or decode(img))
+    monkeypatch.setattr(DatasetReader, "_query_hf_dataset", compat.LEROBOTS_DELTA_QUERY)  # LeRobot's own
+    chunk = {"action": [i / 10 for i in range(10)]}
+    dataset = LeRobotDataset("local/tiny", root=tiny_dataset, delta_timestamps=chunk)
 
-def test_an_outer_autocast_is_left_as_it_is_and_fp16_without_a_scaler_is_refused(tiny_smolvlm):
-    policy = SimVLAPolicy(make_config(tiny_smolvlm, dtype="float32")).train()
-    with torch.autocast("cpu", dtype=torch.bfloat16):  # accelerate's, on LeRobot 0.6.1 or with the flag
-        assert linear_output_dtypes(policy, make_batch()) == {torch.bfloat16}
-    fp16 = SimVLAPolicy(make_config(tiny_smolvlm, dtype="float16")).train()
-    with pytest.raises(ValueError, match="--accelerator.mixed_precision=fp16"):
-        fp16.forward(make_batch())
+    def items_and_decodes():
+        decoded.clear()
+        items = [dataset[i] for i in (0, 3, 7)]
+        return items, len(decoded)
+
+    theirs, their_decodes = items_and_decodes()
+    SimVLAPolicy(make_config(tiny_smolvlm))
+    ours, our_decodes = items_and_decodes()
+    assert (their_decodes, our_decodes) == (3 * 2 * 11, 3 * 2)  # 2 cameras: of 1 + 10 frames, then of 1
+    for a, b in zip(theirs, ours, strict=True):
+        assert a.keys() == b.keys()
+        for key in a:
+            assert torch.equal(a[key], b[key]) if isinstance(a[key], torch.Tensor) else a[key] == b[key], key
 
 
 # --- FSDP2 wrap units, vlm/ with every save, the VLM of a DCP resume -------------------------------------
@@ -357,7 +353,7 @@ def test_checkpoints_load_across_the_two_lerobots_with_the_same_actions(tiny_dat
         assert torch.allclose(here, there, atol=1e-5), (trainer, (here - there).abs().max())
 
 
-# --- the real lerobot-train on this LeRobot: bf16 default, save, resume, fine-tune -----------------------
+# --- the real lerobot-train on this LeRobot: the default precision, save, resume, fine-tune ---------------
 def without_lerobots_torchcodec_block(log: str) -> str:
     """The log less what LeRobot logs where torchcodec is installed but its FFmpeg libraries are not (each
     lerobot-train run, docs/lerobot_versions.md): torchcodec's load error, then LeRobot's fallback line."""
@@ -365,7 +361,7 @@ def without_lerobots_torchcodec_block(log: str) -> str:
     return re.sub(block, "", log, flags=re.S)
 
 
-def test_lerobot_train_defaults_to_bf16_then_resumes_and_fine_tunes(tiny_dataset, tiny_smolvlm, tmp_path):
+def test_lerobot_train_by_default_then_resumes_and_fine_tunes(tiny_dataset, tiny_smolvlm, tmp_path):
     flags = [f for f in tiny_policy_flags(tiny_smolvlm) if not f.startswith("--policy.dtype")]  # the default
     common = ["--dataset.repo_id=local/tiny", f"--dataset.root={tiny_dataset}", "--num_workers=0"]
     common += ["--batch_size=2", "--wandb.enable=false", "--log_freq=1"]
@@ -380,8 +376,8 @@ def test_lerobot_train_defaults_to_bf16_then_resumes_and_fine_tunes(tiny_dataset
         f"--output_dir={out}",
     )
     log = proc.stdout + proc.stderr
-    if ON_MAIN:  # no accelerate autocast: the policy's own
-        assert "'mixed_precision': 'no'" in log and "loss under bf16 autocast" in log, log[-3000:]
+    if ON_MAIN:  # no accelerate autocast: the policy's own, by the rule (test_precision.py)
+        assert "'mixed_precision': 'no'" in log and "SimVLA trains " in log, log[-3000:]
     rest = without_lerobots_torchcodec_block(log)
     assert "Traceback" not in rest and "Likely causes" not in rest, rest[-3000:]
     resumed = run_cli(

@@ -54,7 +54,7 @@ DEFAULTS = {
     "scheduler_decay_steps": (150_000, "Table 7 training steps (used by the cosine ablation only)"),
     "scheduler_decay_lr": (0.0, "cosine ablation: decays to 0"),
     "vlm_freeze_steps": (0, "Table 7: no warm-up (the authors' code has an optional 1000)"),
-    "dtype": ("bfloat16", "Table 7"),
+    "dtype": ("auto", "Table 7's bf16 where the device computes it natively, fp32 elsewhere"),
     # the fast paths are opt-in: the plain path is the reference the paper's numbers come from
     "inference_bf16": (False, "fp32 at serving, as the authors"),
     "compile_model": (False, "plain eager head"),

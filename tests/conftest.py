@@ -24,14 +24,19 @@ def fresh_torch_compile():
 
 
 def cpu_kind() -> str:
-    """The CPU's vendor and torch's kernel level (AVX2, AVX512, ...). Float results are bit-reproducible on
-    one kind of CPU and differ in the last bits between kinds: another kernel rounds differently."""
+    """The CPU's vendor, torch's kernel level (AVX2, AVX512, ...) and its bf16 units (AMX, AVX512BF16): float
+    results are bit-reproducible on one kind of CPU and differ in the last bits between kinds, whose kernels
+    round differently (oneDNN takes other paths with AMX or AVX512-BF16)."""
+    from lerobot_policy_simvla.precision import probe_hardware
+
     try:
         with open("/proc/cpuinfo") as info:
             vendor = next(line.split(":")[1].strip() for line in info if line.startswith("vendor_id"))
     except (OSError, StopIteration):
         vendor = platform.processor() or platform.machine()
-    return f"{vendor}-{torch.backends.cpu.get_cpu_capability()}"
+    cpu = probe_hardware("cpu")
+    units = "-AMX" if cpu.cpu_amx else "-AVX512BF16" if cpu.cpu_avx512_bf16 else ""
+    return f"{vendor}-{cpu.cpu_isa}{units}"
 
 
 def assert_pinned(actual: torch.Tensor, file: Path, key: str) -> None:

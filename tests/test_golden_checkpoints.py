@@ -2,11 +2,12 @@
 in today's format, with the actions it predicts for a fixed observation and noise. Every later change must
 keep them bit-identical; re-pin a fixture only with the reason written here.
 
-Each variant's `expected_actions.safetensors` was pinned on a Xeon with AMX. Float results differ in the last
-bits between kinds of CPU, so `expected_actions.<cpu kind>.safetensors` pins the same observation and noise
-on another kind (its metadata names the kind and the code: AuthenticAMD-AVX2, at 331c418, when a session
-first ran on an AMD EPYC). A pin of this machine's kind is checked bit for bit; without one, the reference
-pin within float rounding (conftest.assert_pinned).
+Each variant's `expected_actions.safetensors` was pinned on a Xeon with AMX (its metadata, added later without
+touching a tensor: cpu GenuineIntel-AVX512-AMX, code 2af1acd). Float results differ in the last bits between
+kinds of CPU, so `expected_actions.<cpu kind>.safetensors` pins the same observation and noise on another kind
+(its metadata names the kind and the code: AuthenticAMD-AVX2, at 331c418, when a session first ran on an AMD
+EPYC). A pin is checked bit for bit on the kind its metadata names, and within float rounding on any other
+(conftest.assert_pinned, conftest.cpu_kind: a Xeon without AMX is another kind than one with it).
 
 History: made at commit 2af1acd (before the model moved into `SimVLAPolicy.model`), loaded since with the
 weight-name mapping of that time and its actions checked unchanged; converted to today's names by loading

@@ -55,7 +55,6 @@ import inference  # noqa: E402
 import report  # noqa: E402
 import rollout  # noqa: E402
 import torch  # noqa: E402
-import train_memory  # noqa: E402
 import training  # noqa: E402
 from common import BASELINES, CUDA_ONLY, MEMORY_OPTIONS, PAPER_DEFAULT, SIMVLA_VARIANTS, TRAIN_BATCH  # noqa: E402
 
@@ -124,7 +123,7 @@ def main(argv=None):
     parser.add_argument(
         "--tiny",
         action="store_true",
-        help="toy size of the GPU check's dry run (train_memory.py), with --skip-train",
+        help="toy size of the GPU check's dry run (common.toy_vlms, common.toy_heads), with --skip-train",
     )
     args = parser.parse_args(argv)
     if args.device == "cuda" and not torch.cuda.is_available():
@@ -175,8 +174,8 @@ def main(argv=None):
         tmp = Path(tmp)
         assets = common.build_assets(tmp)
         if args.tiny:
-            train_memory.toy_vlms(assets)
-            train_memory.toy_heads()
+            common.toy_vlms(assets)
+            common.toy_heads()
         if args.fsdp:
             results = fsdp_memory.run(
                 assets, tmp, args.world_size, args.batch, args.checkpointing, args.mem_cap_gb, log

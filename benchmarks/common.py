@@ -232,3 +232,29 @@ def machine_info(device) -> dict:
         info["gpu"] = torch.cuda.get_device_name()
     info["bf16_native"] = probe_hardware(device).native_bf16()  # (bool, the capability that says so)
     return info
+
+
+# The GPU check's toy size (`--tiny` of bench.py, train_memory.py, cuda_syncs.py): tiny VLM configs at the
+# real image sizes and tokens per view, and tiny heads: every row runs the real code in seconds on a CPU.
+def toy_vlms(assets: dict[str, Path]) -> None:
+    """Overwrite the real-size VLM configs that `build_assets` wrote with tiny ones of the same
+    classes: SimVLA's Idefics3 at 384 px (36 tokens per view, as SmolVLM-500M), SmolVLA's SmolVLM2 at 512 px
+    (64 tokens per view, as SmolVLM2-500M)."""
+    from transformers import SmolVLMConfig
+
+    from lerobot_policy_simvla.tools import offline_vlm as ov
+
+    tok = ov.smolvlm2_tokenizer()
+    vocab, image_token = ov._round_vocab(len(tok)), tok.convert_tokens_to_ids("<image>")
+    for key, config_class, size in (("simvla_vlm", None, 384), ("smolvla_vlm", SmolVLMConfig, 512)):
+        kw = {"config_class": config_class} if config_class else {}
+        cfg = ov.tiny_smolvlm_config(vocab, image_token, image_size=size, **kw)
+        cfg.vision_config.patch_size, cfg.scale_factor = 16, 4  # the real models' grid: 384 px → 6 × 6
+        cfg.save_pretrained(assets[key])
+
+
+def toy_heads() -> None:
+    """Shrink the head of every SimVLA row (SIMVLA_VARIANTS) in this process; large stays larger."""
+    for overrides in SIMVLA_VARIANTS.values():
+        large = overrides["head_size"] == "large"
+        overrides.update(head_hidden_size=64 if large else 32, head_depth=3 if large else 2, head_num_heads=4)

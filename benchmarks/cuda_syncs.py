@@ -21,7 +21,6 @@ from pathlib import Path
 
 import common
 import torch
-import train_memory
 
 import lerobot_policy_simvla
 
@@ -76,7 +75,9 @@ def main(argv=None):
     parser.add_argument(
         "--label", default=common.PAPER_DEFAULT, help="a SimVLA row of common.SIMVLA_VARIANTS"
     )
-    parser.add_argument("--tiny", action="store_true", help="toy size (train_memory.py): a wiring check")
+    parser.add_argument(
+        "--tiny", action="store_true", help="toy size (common.toy_vlms, common.toy_heads): a wiring check"
+    )
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     if args.device == "cuda" and not torch.cuda.is_available():
@@ -84,8 +85,8 @@ def main(argv=None):
     with tempfile.TemporaryDirectory(prefix="simvla_syncs_") as tmp:
         assets = common.build_assets(Path(tmp))
         if args.tiny:
-            train_memory.toy_vlms(assets)
-            train_memory.toy_heads()
+            common.toy_vlms(assets)
+            common.toy_heads()
         policy, pre = common.build_policy(args.label, args.device, assets)
     batch = pre(common.raw_observation(1))
     steps = policy.config.n_action_steps

@@ -9,10 +9,19 @@ learning.py and transfer.py call it at the end of a run, writing results.png bes
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 
-from learning import wilson
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval of a success rate: honest at small n and at 0 or n successes."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def render(results: dict, png: Path, title: str = "") -> Path:

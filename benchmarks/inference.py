@@ -122,7 +122,5 @@ def inference_worker(spec: dict) -> dict:
 if __name__ == "__main__":
     worker_spec = json.loads(sys.argv[1])
     if worker_spec["tiny"]:
-        from train_memory import toy_heads
-
-        toy_heads()
+        common.toy_heads()
     print(json.dumps(inference_worker(worker_spec)))

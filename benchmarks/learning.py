@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import re
 import shutil
@@ -32,6 +31,8 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+
+from figures import render, wilson
 
 from lerobot_policy_simvla.dataset_tools.libero.experiment import (
     BIN,
@@ -75,16 +76,6 @@ DEFAULT = dict(
 SAVE_EVERY = 1000  # steps between a training's saves: what a stopped run loses
 RESUMED = "# resumed at step"  # the line train() writes into a training's log before a resumed part
 QUICK = DEFAULT | dict(tasks="0,1", demos=1, steps=4, batch_size=2, eval_episodes=1, episode_length=8)
-
-
-def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95 % Wilson score interval of a success rate: honest at small n and at 0 or n successes."""
-    if n == 0:
-        return 0.0, 1.0
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def train_flags(policy: str, vlm: Path, smolvla_vlm: Path, image: int) -> list[str]:
@@ -381,8 +372,6 @@ def save_results(out: Path, results: dict, table_of, title: str) -> dict:
     (out / "results.json").write_text(json.dumps(results, indent=1))
     results = json.loads((out / "results.json").read_text())
     print(table_of(results))
-    from figures import render  # imports this module
-
     render(results, out / "results.png", title)
     return results
 

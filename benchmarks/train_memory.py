@@ -9,9 +9,7 @@ preset builds from `get_optim_params()` (what lerobot-train builds), bf16 autoca
 `--policy.dtype=bfloat16`), forward, backward, grad clip, optimizer step. No warm-up step: the peak covers
 every step from the first, the AdamW moments from the first `optimizer.step()` on.
 
-This file also holds the GPU check's toy size (`--tiny` here, in bench.py and in cuda_syncs.py): tiny VLM
-configs at the real image sizes and tokens per view (`toy_vlms`) and tiny heads (`toy_heads`), so that
-every row runs the real code in seconds on a CPU. It checks wiring, not speed or memory.
+`--tiny` is the GPU check's toy size (common.toy_vlms, common.toy_heads): a wiring check, not speed or memory.
 """
 
 import argparse
@@ -24,30 +22,6 @@ from pathlib import Path
 import common
 import report
 import training
-
-
-def toy_vlms(assets: dict[str, Path]) -> None:
-    """Overwrite the real-size VLM configs that `common.build_assets` wrote with tiny ones of the same
-    classes: SimVLA's Idefics3 at 384 px (36 tokens per view, as SmolVLM-500M), SmolVLA's SmolVLM2 at 512 px
-    (64 tokens per view, as SmolVLM2-500M)."""
-    from transformers import SmolVLMConfig
-
-    from lerobot_policy_simvla.tools import offline_vlm as ov
-
-    tok = ov.smolvlm2_tokenizer()
-    vocab, image_token = ov._round_vocab(len(tok)), tok.convert_tokens_to_ids("<image>")
-    for key, config_class, size in (("simvla_vlm", None, 384), ("smolvla_vlm", SmolVLMConfig, 512)):
-        kw = {"config_class": config_class} if config_class else {}
-        cfg = ov.tiny_smolvlm_config(vocab, image_token, image_size=size, **kw)
-        cfg.vision_config.patch_size, cfg.scale_factor = 16, 4  # the real models' grid: 384 px → 6 × 6
-        cfg.save_pretrained(assets[key])
-
-
-def toy_heads() -> None:
-    """Shrink the head of every SimVLA row (common.SIMVLA_VARIANTS) in this process; large stays larger."""
-    for overrides in common.SIMVLA_VARIANTS.values():
-        large = overrides["head_size"] == "large"
-        overrides.update(head_hidden_size=64 if large else 32, head_depth=3 if large else 2, head_num_heads=4)
 
 
 def main(argv=None):
@@ -69,7 +43,7 @@ def main(argv=None):
     with tempfile.TemporaryDirectory(prefix="simvla_train_memory_") as tmp:
         assets = common.build_assets(Path(tmp))
         if args.tiny:
-            toy_vlms(assets)
+            common.toy_vlms(assets)
         train = training.run_training(
             jobs, args.device, assets, args.steps, False, args.mem_cap_gb, Path(tmp), log, tiny=args.tiny
         )

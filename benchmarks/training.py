@@ -79,7 +79,7 @@ def train_worker(spec: dict) -> None:
 
 def run_training(jobs, device, assets, steps, warmup, mem_cap_gb, workdir: Path, log, tiny=False) -> dict:
     """jobs: (label, precision, options) tuples, also the keys of the result. Each job in its own process;
-    `tiny`: with the GPU check's toy heads (train_memory.toy_heads)."""
+    `tiny`: with the GPU check's toy heads (common.toy_heads)."""
     results = {}
     for label, precision, options in jobs:
         out = workdir / f"train_{len(results)}.json"
@@ -119,7 +119,5 @@ def run_training(jobs, device, assets, steps, warmup, mem_cap_gb, workdir: Path,
 if __name__ == "__main__":
     worker_spec = json.loads(sys.argv[1])
     if worker_spec.get("tiny"):
-        from train_memory import toy_heads  # here only: train_memory imports this module
-
-        toy_heads()
+        common.toy_heads()
     train_worker(worker_spec)

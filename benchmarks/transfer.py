@@ -21,6 +21,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import learning
+from figures import wilson
 from learning import (
     REPO_ID,
     evaluate,
@@ -35,7 +36,6 @@ from learning import (
     save_results,
     successes,
     train,
-    wilson,
 )
 
 from lerobot_policy_simvla.dataset_tools.libero.experiment import small_simvla_flags

@@ -1,6 +1,8 @@
-"""The package layout: the policy core never imports a tool, and no module imports itself in a circle.
+"""The package layout: the model math is plain torch, the policy core never imports a tool, and no module (of
+the package or of benchmarks/) imports itself in a circle.
 
-Read statically from the source (ast), so the test sees every import, including those inside functions.
+Read statically from the source (ast), so the test sees every import, including those inside functions (the
+package's __init__ imports LeRobot, so a runtime check could not tell).
 """
 
 import ast
@@ -20,10 +22,14 @@ def module_name(path: Path) -> str:
 MODULES = {module_name(p): p for p in PACKAGE.rglob("*.py")}
 
 
-def imports_of(name: str) -> set[str]:
-    """Package modules that `name` imports (absolute or relative, at any depth of its code)."""
-    path = MODULES[name]
-    package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+# The model math (the head, flow matching, the backbones, the CUDA graph, the precision rule): torch,
+# transformers and each other, nothing of LeRobot, checks.py or compat.py, at any depth of their imports.
+PLAIN_TORCH = ("action_head", "flow_matching", "vlm", "cuda_graph", "precision")
+BENCHMARKS = {p.stem: p for p in (PACKAGE.parent / "benchmarks").glob("*.py")}
+
+
+def imported_names(path: Path, package: str = "") -> set[str]:
+    """Every dotted name `path` imports, absolute or relative (against `package`), at any depth."""
     found = set()
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
@@ -36,9 +42,20 @@ def imports_of(name: str) -> set[str]:
             targets = [base] + [f"{base}.{alias.name}" for alias in node.names]
         else:
             continue
-        # a package's __init__ is not an edge: it only registers and re-exports
-        found |= {t for t in targets if t in MODULES and t != name and MODULES[t].name != "__init__.py"}
+        found |= set(targets)
     return found
+
+
+def imports_of(name: str) -> set[str]:
+    """Package modules that `name` imports (absolute or relative, at any depth of its code)."""
+    path = MODULES[name]
+    package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+    # a package's __init__ is not an edge: it only registers and re-exports
+    return {
+        t
+        for t in imported_names(path, package)
+        if t in MODULES and t != name and MODULES[t].name != "__init__.py"
+    }
 
 
 def reachable(start: str) -> set[str]:
@@ -70,6 +87,39 @@ def test_no_core_module_imports_a_tool():
 def test_the_import_graph_has_no_circle():
     for name in MODULES:
         assert name not in reachable(name), f"import circle through {name}"
+
+
+def test_the_model_math_is_plain_torch():
+    """The math modules and everything they import inside the package reach neither LeRobot nor the
+    plugin's LeRobot-side modules: the head and the backbones can be read, tested and reused alone."""
+    assert "lerobot_policy_simvla.action_head" in reachable("lerobot_policy_simvla.cuda_graph")  # walk works
+    for short in PLAIN_TORCH:
+        name = f"lerobot_policy_simvla.{short}"
+        modules = {name} | reachable(name)
+        glue = sorted(m for m in modules if m.rsplit(".", 1)[1] in ("checks", "compat", "modeling_simvla"))
+        assert not glue, f"{name} reaches {glue}"
+        for module in modules:
+            package = module.rsplit(".", 1)[0]
+            lerobot = sorted(
+                t for t in imported_names(MODULES[module], package) if t.split(".")[0] == "lerobot"
+            )
+            assert not lerobot, f"{name} reaches LeRobot: {module} imports {lerobot}"
+
+
+def test_the_benchmarks_import_no_circle():
+    """benchmarks/ run as scripts and import each other by plain name (pytest's pythonpath has the folder)."""
+
+    def deps(stem):
+        return {t.split(".")[0] for t in imported_names(BENCHMARKS[stem])} & BENCHMARKS.keys() - {stem}
+
+    assert "common" in deps("bench")  # the walk works
+    for start in BENCHMARKS:
+        seen, todo = set(), [start]
+        while todo:
+            for dep in deps(todo.pop()) - seen:
+                seen.add(dep)
+                todo.append(dep)
+        assert start not in seen, f"benchmarks/: import circle through {start}.py"
 
 
 def test_ruff_check_and_format_pass():

@@ -58,6 +58,7 @@ def main(argv=None) -> dict:
 
     from lerobot_policy_simvla.dataset_tools.libero.offline import prepare_offline_libero
     from lerobot_policy_simvla.dataset_tools.libero.record import DEFAULT_REPO_ID
+    from lerobot_policy_simvla.precision import probe_hardware
     from lerobot_policy_simvla.tools.offline_vlm import build_tiny_smolvlm
 
     out = args.out.resolve()
@@ -109,7 +110,9 @@ def main(argv=None) -> dict:
         times[f"eval_{name}_s"] = round(time.monotonic() - t)
         results[name] = json.loads((evaluation / "eval_info.json").read_text())["overall"]
 
+    cpu = probe_hardware("cpu")
     summary = {
+        "cpu": f"{cpu.name} ({cpu.cpu_isa}, bf16 {'native' if cpu.native_bf16()[0] else 'not native'})",
         "success_rate_pct": results["trained"]["pc_success"],
         "untrained_success_rate_pct": results["untrained"]["pc_success"],
         "eval_episodes": results["trained"]["n_episodes"],
@@ -124,7 +127,7 @@ def main(argv=None) -> dict:
         f"{summary['success_rate_pct']:.0f}% success, "
         f"untrained {summary['untrained_success_rate_pct']:.0f}% | "
         f"record {times['record_s']}s, train {times['train_s']}s, eval {times['eval_trained_s']}s + "
-        f"{times['eval_untrained_s']}s\nartifacts in {out}"
+        f"{times['eval_untrained_s']}s on {summary['cpu']}\nartifacts in {out}"
     )
     return summary
 

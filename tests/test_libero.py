@@ -359,6 +359,7 @@ def test_quickstart_stages_at_ci_size(sandbox, tmp_path):
     )
     summary = json.loads((out / "summary.json").read_text())
     assert {"record_s", "train_s", "eval_trained_s", "eval_untrained_s", "success_rate_pct"} <= set(summary)
+    assert summary["cpu"].endswith(("bf16 native)", "bf16 not native)"))  # every figure names its CPU
     untrained = json.loads((out / "eval_untrained" / "eval_info.json").read_text())["overall"]
     assert untrained["n_episodes"] == 1 and summary["untrained_success_rate_pct"] == untrained["pc_success"]
     trained_weights = load_file(Path(summary["checkpoint"]) / "model.safetensors")

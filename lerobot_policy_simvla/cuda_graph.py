@@ -2,7 +2,8 @@
 
 At batch 1 one velocity call is hundreds of small kernels (depth × ~15); on a GPU their launch cost, not
 their arithmetic, sets the latency. Capturing the call once per input shape and replaying it launches them
-all at once; the Euler loop around it stays LeRobot's `euler_integrate`. The captured function is the plain
+all at once; the Euler loop around it is SimVLA's own (`SimVLA.sample_actions`; LeRobot's `euler_integrate`
+under Real-Time Chunking). The captured function is the plain
 path's, so the math is the same; the graph fixes memory addresses, so inputs are copied into static
 buffers before each replay, and a graph is re-captured when the input shapes or the weights' storage
 (e.g. after `.to(dtype)`) change.

@@ -3,7 +3,8 @@
     x_t = t·ε + (1 − t)·x,   target velocity u = ε − x,   so   x = x_t − t·u.
 
 Training regresses v_θ(x_t, o_t, t) onto u; inference integrates dx/dt = v from t = 1 to t = 0 with a
-few Euler steps, through LeRobot's `euler_integrate` (the same loop, with its real-time-chunking hook).
+few Euler steps: `SimVLA.sample_actions`'s own loop, or LeRobot's `euler_integrate` (the same steps, bit for
+bit, with its real-time-chunking hook) under Real-Time Chunking.
 """
 
 import torch

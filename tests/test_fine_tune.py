@@ -17,7 +17,7 @@ from safetensors.torch import load_file
 from lerobot_policy_simvla import SimVLAConfig, SimVLAPolicy
 
 FIXTURES = Path(__file__).parent / "fixtures"
-README = Path(__file__).parents[1] / "README.md"
+FINE_TUNING_DOC = Path(__file__).parents[1] / "docs" / "fine_tuning.md"
 # model.safetensors of the 2-step fine-tune below (golden concat checkpoint → its own layout), pinned at
 # commit 331c418, before embodiment.py, on the CPU kind its metadata names: a same-layout fine-tune changes
 # no bit.
@@ -190,10 +190,9 @@ def test_rename_map_keeps_the_checkpoints_camera_names(trained_checkpoint, robot
     ]
 
 
-def readme_commands(section: str) -> list[list[str]]:
-    """The shell commands of the first ```bash block after the README heading `section`."""
-    text = README.read_text().split(f"## {section}\n", 1)[1]
-    block = re.search(r"```bash\n(.*?)```", text, re.S).group(1)
+def doc_commands(doc: Path) -> list[list[str]]:
+    """The shell commands of the first ```bash block of `doc`."""
+    block = re.search(r"```bash\n(.*?)```", doc.read_text(), re.S).group(1)
     return [shlex.split(cmd) for cmd in block.replace("\\\n", " ").splitlines() if cmd.strip()]
 
 
@@ -203,14 +202,14 @@ def with_flags(args: list[str], **flags: str) -> list[str]:
     return out + [f"--{k}={v}" for k, v in flags.items()]
 
 
-def test_the_readme_fine_tunes_the_authors_checkpoint_onto_an_so101(
+def test_the_docs_fine_tune_the_authors_checkpoint_onto_an_so101(
     authors_converted, robots, tiny_smolvlm, tmp_path
 ):
-    """README "Fine-tune on your robot", with the authors-format fixture and a local SO-101-shaped dataset in
+    """docs/fine_tuning.md's commands, with the authors-format fixture and a local SO-101-shaped dataset in
     place of the placeholders, run from an empty directory as written (test sizes for steps and batch)."""
     up = authors_converted.parent / "up"
     so101 = str(robots["so101"])
-    convert, train, evaluate = readme_commands("Fine-tune on your robot")
+    convert, train, evaluate = doc_commands(FINE_TUNING_DOC)
     assert [convert[0], train[0], evaluate[0]] == ["simvla-convert", "lerobot-train", "lerobot-eval"]
     convert = [str(up) if a == "YuankaiLuo/SimVLA-LIBERO" else a for a in convert]
     convert = [str(up / "libero_norm.json") if a == "libero_norm.json" else a for a in convert]

@@ -86,7 +86,8 @@ def read_delta_frames_by_column(self: DatasetReader, query_indices: dict[str, li
     (LeRobot always sets one) formats every column of an indexed row, so on a dataset that stores its cameras
     as images each sample decodes chunk_size × cameras frames it throws away (lerobot #4392). A one-column
     view (`select_columns`, a zero-copy projection that keeps the column-wise transform) reads the same
-    values: the quick-start's samples load ~4x faster. Video keys are decoded elsewhere, as before."""
+    values (a quick-start sample: 181 → 48 ms on a 2-core AMD EPYC, 2026-12-22, with other work beside it).
+    Video keys are decoded elsewhere, as before."""
     views = self.__dict__.get("_simvla_column_views")
     if views is None or views[0] is not self.hf_dataset:  # one set of views per loaded table
         views = self._simvla_column_views = (self.hf_dataset, {})

@@ -6,11 +6,10 @@
     sample_actions  observe once, then Euler steps over the head's velocity (action_head.py); the
                     tensors-to-actions function, one graph under torch.compile
 `SimVLAPolicy` is the thin LeRobot wrapper around it: a batch checked (checks.py) and turned into the model's
-inputs (`prepare_inputs`), the receding-horizon action queue, optimizer groups, the training schedule,
-checkpoint I/O (checkpoint.py).
+inputs (`prepare_inputs`), the receding-horizon action queue, optimizer groups, the training schedule
+(training_schedule.py), checkpoint I/O (checkpoint.py).
 """
 
-import contextlib
 import logging
 from collections import deque
 from dataclasses import dataclass
@@ -47,8 +46,9 @@ from .compat import install_lerobot_patches, save_base_policy
 from .configuration_simvla import SimVLAConfig
 from .cuda_graph import CUDAGraphed
 from .embodiment import adapt_weights, follow_the_dataset, is_fine_tune
-from .precision import TrainingPrecision, inference_weights_bf16, probe_hardware
+from .precision import inference_weights_bf16, probe_hardware
 from .processor_simvla import check_saved_processors
+from .training_schedule import TrainingSchedule
 from .vlm import (
     InstructionTokens,
     VLMBackbone,
@@ -224,17 +224,11 @@ class SimVLAPolicy(PreTrainedPolicy):
         self._checked_layout = None  # the last batch layout check_batch passed
         # LeRobot main's FSDP2 reads the wrap units from the class; they depend on the backbone built here.
         type(self)._fsdp_wrap_modules = fsdp_wrap_units(self.model)
-        # Training forward passes so far: saved with the weights, it drives vlm_freeze_steps and makes the
-        # training noise a function of (train_seed, count, rank): a resumed run continues the same trajectory.
+        # Training forward passes so far, saved with the weights: it drives the training schedule (the freeze
+        # window, the per-step seed), so a resumed run continues the same trajectory.
         self.register_buffer("training_forward_passes", torch.zeros((), dtype=torch.long))
-        # Its value on the host, read from the tensor once after building or loading, then counted beside it:
-        # a training step reads nothing back for the schedule or the seeds.
-        self._passes: int | None = None
-        self.register_load_state_dict_post_hook(lambda policy, _: setattr(policy, "_passes", None))
-        self._trains_outside_freeze: set[str] | None = None  # recorded at the first training forward
-        self._optimizer_has_vlm_group = False  # get_optim_params was called
-        self._warned_vlm_lr = False
-        self.training_precision = TrainingPrecision(config)  # dtype (T7), by the rule of precision.py
+        self.schedule = TrainingSchedule(self)  # precision, freeze window, seeds (training_schedule.py)
+        self.register_load_state_dict_post_hook(lambda policy, _: policy.schedule.reload())
         # bf16 inference (inference_bf16), decided here once by the same rule: where bf16 is native the
         # weights are cast for good (an fp32 state dict loaded next is rounded on the way in) and the policy
         # refuses to train or save; elsewhere they stay fp32.
@@ -286,25 +280,19 @@ class SimVLAPolicy(PreTrainedPolicy):
         vlm = [p for p in self.model.vlm.parameters() if p.requires_grad]
         rest = [p for n, p in self.named_parameters() if not n.startswith("model.vlm.") and p.requires_grad]
         groups = [{"params": rest}]
-        self._optimizer_has_vlm_group = True
+        self.schedule.optimizer_has_vlm_group = True
         if vlm:
             groups.append({"params": vlm, "lr": self.config.optimizer_lr * self.config.vlm_lr_multiplier})
         return groups
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
-        """Flow-matching loss; in training, with the freeze schedule and the per-step RNG applied."""
+        """Flow-matching loss; in training, one step of the training schedule (precision, freeze window,
+        per-step seed)."""
         self._refuse_if_inference_only("train")
         inputs = self.prepare_inputs(batch, targets=True)
-        with self.training_precision.autocast(inputs.state.device):
-            if not self.training:
-                loss = self.model.loss(inputs, inputs.actions, inputs.action_is_pad, reduction)
-            else:
-                self._warn_once_if_the_vlm_lr_group_is_missing()
-                self._apply_freeze_schedule()
-                with self._step_rng():
-                    loss = self.model.loss(inputs, inputs.actions, inputs.action_is_pad, reduction)
-                self.training_forward_passes += 1
-                self._passes = self._forward_passes() + 1
+        device = inputs.state.device
+        with self.schedule.step(device) if self.training else self.schedule.precision.autocast(device):
+            loss = self.model.loss(inputs, inputs.actions, inputs.action_is_pad, reduction)
         return loss, {}
 
     def predict_action_chunk(
@@ -388,67 +376,11 @@ class SimVLAPolicy(PreTrainedPolicy):
         """(…, action_dim) → {dataset action key: (…, dim)} for a policy trained on a merged dataset."""
         return split(action, self.config.action_layout or [("action", self.config.action_dim)])
 
-    # --- training schedule -----------------------------------------------------------------------------
-    @contextlib.contextmanager
-    def _step_rng(self):
-        """Fork the global RNG and seed it from (train_seed, forward count, rank): noise, t and dropout of
-        step k are then the same whether or not the run was interrupted and resumed (LeRobot's resume does
-        not restore the RNG stream exactly). train_seed=None keeps the global RNG."""
-        if self.config.train_seed is None:
-            yield
-            return
-        rank = torch.distributed.get_rank() if torch.distributed.is_initialized() else 0
-        device = self.training_forward_passes.device
-        with torch.random.fork_rng(devices=[device.index or 0] if device.type == "cuda" else []):
-            torch.manual_seed(hash((self.config.train_seed, self._forward_passes(), rank)) % 2**63)
-            yield
-
-    def _forward_passes(self) -> int:
-        if self._passes is None:
-            self._passes = int(self.training_forward_passes)
-        return self._passes
-
     def _noise_source(self, device) -> torch.Generator | None:
         """None: the global torch RNG (lerobot's --seed seeds it); noise_seed: the same noise each episode."""
         if self.config.noise_seed is not None and self._noise_generator is None:
             self._noise_generator = torch.Generator(device=device).manual_seed(self.config.noise_seed)
         return self._noise_generator
-
-    def _warn_once_if_the_vlm_lr_group_is_missing(self):
-        c = self.config
-        if self._optimizer_has_vlm_group or self._warned_vlm_lr or c.vlm_lr_multiplier == 1.0 or c.freeze_vlm:
-            return
-        logger.warning(
-            "the optimizer was not built from policy.get_optim_params() (lerobot-train does that only with "
-            "--use_policy_training_preset=true), so the VLM trains at the full learning rate, not at "
-            "vlm_lr_multiplier=%s × lr (T6: 1.0 collapses LIBERO to 44 %%)",
-            c.vlm_lr_multiplier,
-        )
-        self._warned_vlm_lr = True
-
-    def _apply_freeze_schedule(self):
-        """The authors' warm-up (vlm_freeze_steps): only the action encoder/decoder train for N steps. It
-        pauses what trains when training starts and restores exactly that set, so freezing done elsewhere
-        (freeze_vlm, PEFT's frozen base weights) is never undone."""
-        if self.config.vlm_freeze_steps <= 0:
-            return
-        if self._trains_outside_freeze is None:
-            self._trains_outside_freeze = {n for n, p in self.model.named_parameters() if p.requires_grad}
-            if self._forward_passes() >= self.config.vlm_freeze_steps:
-                # LeRobot loads a resumed run and a fine-tune's --policy.path the same way: the count
-                # must continue for --resume to be exact, so a fine-tune starts past its window.
-                logger.warning(
-                    "the vlm_freeze_steps=%d window is already over: this checkpoint has trained %d forward "
-                    "passes, and the count continues over the checkpoint's life (so --resume is exact). To "
-                    "freeze again when fine-tuning from it, set --policy.vlm_freeze_steps=%d",
-                    self.config.vlm_freeze_steps,
-                    self._forward_passes(),
-                    self._forward_passes() + self.config.vlm_freeze_steps,
-                )
-        in_window = self._forward_passes() < self.config.vlm_freeze_steps
-        for name, p in self.model.named_parameters():
-            encoder_decoder = name.startswith(("head.action_encoder.", "head.action_decoder."))
-            p.requires_grad_(name in self._trains_outside_freeze and (encoder_decoder or not in_window))
 
     def _refuse_if_inference_only(self, what: str) -> None:
         if self.inference_only:

@@ -113,7 +113,7 @@ def test_a_training_step_reads_the_device_once(tiny_smolvlm, monkeypatch, freeze
     syncs = count_plugin_syncs(monkeypatch)
     assert step() == {}
     assert len(syncs) == 1 and "checks.py" in syncs[0], syncs
-    assert int(policy.training_forward_passes) == policy._forward_passes() == 2
+    assert int(policy.training_forward_passes) == policy.schedule.forward_passes() == 2
 
 
 def test_the_host_count_follows_a_loaded_checkpoint(tiny_smolvlm):
@@ -123,6 +123,6 @@ def test_the_host_count_follows_a_loaded_checkpoint(tiny_smolvlm):
         trained.forward(make_batch())
     fresh = SimVLAPolicy(make_config(tiny_smolvlm)).train()
     fresh.forward(make_batch())
-    assert fresh._forward_passes() == 1
+    assert fresh.schedule.forward_passes() == 1
     fresh.load_state_dict(trained.state_dict())
-    assert fresh._forward_passes() == 3
+    assert fresh.schedule.forward_passes() == 3

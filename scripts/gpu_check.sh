@@ -45,12 +45,12 @@ export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
 
 # What differs between the GPU run and the dry run: the device, the size, the repeats, the limits (s).
 if [ "$DRY_RUN" = 1 ]; then
-    export DEVICE=cpu TINY=--tiny REPEATS=1
+    export DEVICE=cpu TINY=--tiny REPEATS=1 PRECISIONS=fp32,bf16  # bf16 emulated on a CPU: seconds at toy size
     export BENCH_ROWS="SimVLA-S,SimVLA-L" COMPILED_ROWS="SimVLA-S compiled" ROLLOUT_RUNS="SmolVLA:sync"
     export ROLLOUT_FPS=10 ROLLOUT_S=3
     LIMITS=(60 300 120 300 300 60 420 300)
 else
-    export DEVICE=cuda TINY="" REPEATS=3
+    export DEVICE=cuda TINY="" REPEATS=3 PRECISIONS=native  # bf16 where the card has it (docs/precision.md)
     export BENCH_ROWS="SimVLA-S,SimVLA-L,SimVLA-L cuda-graph" COMPILED_ROWS="SimVLA-S compiled,SimVLA-L compiled"
     export ROLLOUT_RUNS="SimVLA-L:sync,SimVLA-L:rtc,SmolVLA:sync,SmolVLA:rtc" ROLLOUT_FPS=30 ROLLOUT_S=10
     LIMITS=(60 300 180 300 300 240 480 300)
@@ -117,7 +117,7 @@ stage_cuda_syncs() {  # the second chunk under torch.cuda.set_sync_debug_mode("w
 
 stage_bench() {  # eager and bf16 rows (and the CUDA-graph row) against SmolVLA in the same run
     "$PYTHON" benchmarks/bench.py --device "$DEVICE" --skip-train --repeats "$REPEATS" --rows "$BENCH_ROWS" \
-        $TINY --json "$OUT_DIR/4_bench.json"
+        --precisions "$PRECISIONS" $TINY --json "$OUT_DIR/4_bench.json"
 }
 
 stage_train_memory() {  # 2 steps at batch 8, bf16, without and with gradient checkpointing: peak memory
@@ -151,7 +151,7 @@ stage_compiled() {  # compile_model=True rows (compiling takes minutes, hence la
         export TORCH_COMPILE_DISABLE=1
     fi
     "$PYTHON" benchmarks/bench.py --device "$DEVICE" --skip-train --repeats "$REPEATS" --rows "$COMPILED_ROWS" \
-        --profile "" $TINY --json "$OUT_DIR/7_compiled.json"
+        --precisions "$PRECISIONS" --profile "" $TINY --json "$OUT_DIR/7_compiled.json"
 }
 
 stage_rollout() {  # real lerobot-rollout runs on the fake robot (benchmarks/rollout.py) on $DEVICE
@@ -159,7 +159,7 @@ stage_rollout() {  # real lerobot-rollout runs on the fake robot (benchmarks/rol
 import json, os, shutil, sys, tempfile
 from pathlib import Path
 sys.path.insert(0, "benchmarks")
-import common, rollout, train_memory
+import common, rollout
 
 env = os.environ
 if not (rollout.BIN / "lerobot-rollout").exists():  # installed with --target: its bin/ is on PATH
@@ -168,7 +168,7 @@ fps, duration = int(env["ROLLOUT_FPS"]), float(env["ROLLOUT_S"])
 with tempfile.TemporaryDirectory(prefix="simvla_rollout_") as tmp:
     assets = common.build_assets(Path(tmp))
     if env["TINY"]:
-        train_memory.toy_vlms(assets)
+        common.toy_vlms(assets)
     checkpoints = rollout.save_checkpoints(assets, Path(tmp))
     results = {}
     for run in env["ROLLOUT_RUNS"].split(","):

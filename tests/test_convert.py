@@ -1,5 +1,5 @@
-"""Converter for the authors' release, on a synthetic checkpoint laid out exactly like
-YuankaiLuo/SimVLA-LIBERO.
+"""Converter for the authors' checkpoints, on a synthetic checkpoint laid out exactly like
+YuankaiLuo/SimVLA-LIBERO: two views with their norm_stats JSON, or one view with a LeRobot dataset's stats.
 
 The reference forward below is written from the authors' documented equations (docs/paper_to_code.md),
 with plain tensor ops and the Hugging Face VLM called directly: it shares no code with the policy.
@@ -104,28 +104,47 @@ def authors_resize(frame):
     return torch.from_numpy(np.array(pil)).permute(2, 0, 1).float() / 255
 
 
-def reference_chunk(sd, vlm_dir, images, state, task, noise):
-    """Upstream forward from the documented equations."""
+def authors_stats(stats: dict) -> tuple[torch.Tensor, ...]:
+    """(state mean, state std, action mean, action std) as the authors' stats loader reads either format."""
+    if "norm_stats" in stats:
+        state, action = stats["norm_stats"]["state"], stats["norm_stats"]["actions"]
+    else:  # a LeRobot dataset's meta/stats.json
+        state, action = stats["observation.state"], stats["action"]
+    return tuple(torch.tensor(s[k], dtype=torch.float32) for s in (state, action) for k in ("mean", "std"))
+
+
+def reference_chunk(sd, vlm_dir, images, state, task, noise, stats, num_views=3):
+    """Upstream forward from the documented equations. `images`: the cameras, in slot order; the other
+    slots of their `num_views` are zero images that image_mask marks empty, as their data loader makes
+    them."""
     vlm = AutoModelForImageTextToText.from_pretrained(vlm_dir).eval()
     vlm.load_state_dict({k[4:]: v for k, v in sd.items() if k.startswith("vlm.")})
     tok = AutoTokenizer.from_pretrained(vlm_dir)
     mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
     std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+    mean_s, std_s, mean_a, std_a = authors_stats(stats)
+    b = state.shape[0]
     with torch.no_grad():
-        views = []
-        for img in images:  # each (B, 3, h, w) in [0, 1]: uint8 frames → PIL 224 (client) → PIL SIZE (server)
-            x = torch.stack([authors_resize(frame) for frame in img])
-            feats = vlm.model.vision_model(pixel_values=(x - mean) / std).last_hidden_state
-            views.append(vlm.model.connector(feats))
-        ids = torch.tensor(
-            [tok(task, padding="max_length", max_length=50, truncation=True)["input_ids"]] * state.shape[0]
-        )
+        slots = torch.zeros(b, num_views, 3, SIZE, SIZE)
+        image_mask = torch.zeros(b, num_views, dtype=torch.bool)
+        # each camera (B, 3, h, w) in [0, 1]: uint8 frames → PIL 224 (client) → PIL SIZE (server)
+        for i, img in enumerate(images):
+            slots[:, i] = (torch.stack([authors_resize(frame) for frame in img]) - mean) / std
+            image_mask[:, i] = True
+        # their model encodes only the views image_mask marks valid (a prefix of the slots): [views | text]
+        feats = vlm.model.vision_model(pixel_values=slots[image_mask]).last_hidden_state
+        tokens = vlm.model.connector(feats)  # (B · valid views, 36, D)
+        views = tokens.reshape(b, -1, tokens.shape[-1])
+        ids = torch.tensor([tok(task, padding="max_length", max_length=50, truncation=True)["input_ids"]] * b)
         text = vlm.model.text_model.get_input_embeddings()(ids)
+        embeds = torch.cat([views, text], 1)
         z = vlm.model.text_model(
-            inputs_embeds=torch.cat(views + [text], 1), use_cache=False
+            inputs_embeds=embeds,
+            attention_mask=torch.ones(embeds.shape[:2], dtype=torch.long),
+            use_cache=False,
         ).last_hidden_state
 
-        s = (state - MEAN_S) / (STD_S + 1e-6)  # upstream z-score with std + 1e-6
+        s = (state - mean_s) / (std_s + 1e-6)  # upstream z-score with std + 1e-6
 
         def lin(x, name):
             return x @ sd[name + ".weight"].T + sd[name + ".bias"]
@@ -134,7 +153,7 @@ def reference_chunk(sd, vlm_dir, images, state, task, noise):
             return F.layer_norm(x, (H,), sd[name + ".weight"], sd[name + ".bias"], eps=1e-5)
 
         freqs = 100.0 ** (-torch.arange(16) / 16)
-        x, b = noise.clone(), state.shape[0]
+        x = noise.clone()
         for k in range(10):
             t = 1.0 - k / 10
             temb = torch.cat([torch.cos(t * freqs), torch.sin(t * freqs)]).expand(b, CHUNK, 32)
@@ -153,7 +172,19 @@ def reference_chunk(sd, vlm_dir, images, state, task, noise):
                 seq = seq + lin(hidden, p + "mlp.fc2")
             v = lin(ln(seq[:, :CHUNK], "transformer.norm"), "transformer.action_decoder")
             x = x - 0.1 * v
-        return x * STD_A + MEAN_A  # un-normalise
+        return x * (std_a + 1e-6) + mean_a  # upstream un-normalisation
+
+
+def converted_chunk(out, obs, noise):
+    """The converted checkpoint, loaded strictly, through its saved processors."""
+    from lerobot.policies.factory import make_pre_post_processors
+
+    policy = SimVLAPolicy.from_pretrained(out)  # strict: every key present, nothing unexpected
+    pre, post = make_pre_post_processors(load_config(out), pretrained_path=str(out))
+    return post(policy.predict_action_chunk(pre(dict(obs)), noise=noise))
+
+
+TASK = "pick up the black bowl between the plate and the ramekin and place it on the plate"
 
 
 def test_converted_policy_matches_the_reference_forward(tmp_path, tiny_smolvlm):
@@ -167,27 +198,56 @@ def test_converted_policy_matches_the_reference_forward(tmp_path, tiny_smolvlm):
         5,
     )
     assert cfg.cameras == ["observation.images.image", "observation.images.image2"]
-    policy = SimVLAPolicy.from_pretrained(out)  # strict: every key present, nothing unexpected
-
-    from lerobot.policies.factory import make_pre_post_processors
-
-    pre, post = make_pre_post_processors(cfg, pretrained_path=str(out))
     g = torch.Generator().manual_seed(3)
     images = [torch.rand(2, 3, 256, 256, generator=g), torch.rand(2, 3, 256, 256, generator=g)]
     state, noise = torch.randn(2, 8, generator=g), torch.randn(2, CHUNK, 7, generator=g)
-    task = "pick up the black bowl between the plate and the ramekin and place it on the plate"
     obs = {
         "observation.images.image": images[0],
         "observation.images.image2": images[1],
         "observation.state": state,
-        "task": [task, task],
+        "task": [TASK, TASK],
     }
-    ours = post(policy.predict_action_chunk(pre(obs), noise=noise))
-    expected = reference_chunk(sd, tiny_smolvlm, images, state, task, noise)
-    assert torch.allclose(ours, expected, atol=1e-4), (ours - expected).abs().max()
+    ours = converted_chunk(out, obs, noise)
+    stats = json.loads((src / "libero_norm.json").read_text())
+    diff = (ours - reference_chunk(sd, tiny_smolvlm, images, state, TASK, noise, stats)).abs().max().item()
+    print(f"two views, authors' stats: max |ours - reference| = {diff:.2e}")
+    assert diff <= 1e-5
 
 
-def test_every_upstream_weight_lands(tmp_path, tiny_smolvlm):
+def test_single_view_conversion_matches_the_authors_single_view_forward(
+    tmp_path, tiny_smolvlm, tiny_dataset, capsys
+):
+    """Their LeRobot-data path trained with one camera and the dataset's meta/stats.json: `--cameras image`
+    gives the VLM slot 0 alone, and LIBERO's wrist view (which the env renders too) changes nothing."""
+    src, sd = upstream_checkpoint(tmp_path / "upstream", tiny_smolvlm)
+    stats_file = tiny_dataset / "meta" / "stats.json"  # written by LeRobot for the dataset on disk
+    out = convert(str(src), str(stats_file), str(tmp_path / "c"), vlm=str(tiny_smolvlm), cameras="image")
+    assert "assumed two views" not in capsys.readouterr().out  # the camera mode was given
+    cfg = load_config(out)
+    assert cfg.cameras == ["observation.images.image"] and cfg.view_keys == cfg.cameras  # one slot
+    assert "observation.images.image2" in cfg.image_features  # taken from the env, never read
+
+    g = torch.Generator().manual_seed(4)
+    image, wrist = torch.rand(2, 3, 256, 256, generator=g), torch.rand(2, 3, 256, 256, generator=g)
+    state, noise = torch.randn(2, 8, generator=g), torch.randn(2, CHUNK, 7, generator=g)
+    obs = {"observation.images.image": image, "observation.state": state, "task": [TASK, TASK]}
+    ours = converted_chunk(out, obs | {"observation.images.image2": wrist}, noise)
+    assert ours.shape == (2, CHUNK, 7)
+    assert torch.equal(ours, converted_chunk(out, obs, noise))  # the same without the wrist view
+    one = converted_chunk(out, {k: v[:1] for k, v in obs.items()}, noise[:1])
+    assert one.shape == (1, CHUNK, 7) and torch.allclose(one, ours[:1], atol=1e-5)
+
+    stats = json.loads(stats_file.read_text())
+    expected = reference_chunk(sd, tiny_smolvlm, [image], state, TASK, noise, stats)  # slot 0 of 3
+    diff = (ours - expected).abs().max().item()
+    print(f"single view, LeRobot stats: max |ours - reference| = {diff:.2e}")
+    assert diff <= 1e-5
+    # the reference sees the camera: the same forward with the wrist view in slot 0 is another chunk
+    swapped = reference_chunk(sd, tiny_smolvlm, [wrist], state, TASK, noise, stats)
+    assert (ours - swapped).abs().max() > 1e-3
+
+
+def test_every_upstream_weight_lands(tmp_path, tiny_smolvlm, capsys):
     src, sd = upstream_checkpoint(tmp_path / "upstream", tiny_smolvlm)
     main(
         [
@@ -200,6 +260,10 @@ def test_every_upstream_weight_lands(tmp_path, tiny_smolvlm):
             str(tiny_smolvlm),
         ]
     )
+    # today's command, without --cameras: two views, and one line that says it assumed them
+    (assumed,) = [line for line in capsys.readouterr().out.splitlines() if "assumed" in line]
+    assert "two views" in assumed and "do not record" in assumed and "--cameras image" in assumed
+    assert load_config(tmp_path / "c").cameras == ["observation.images.image", "observation.images.image2"]
     policy = SimVLAPolicy.from_pretrained(tmp_path / "c")
     ours = policy.state_dict()
     assert torch.equal(ours["model.head.context_proj.weight"], sd["transformer.vlm_proj.weight"])
@@ -249,3 +313,38 @@ def test_refuses_to_write_over_the_authors_checkpoint(tmp_path, tiny_smolvlm):
     with pytest.raises(ValueError, match="is the authors' checkpoint itself"):
         convert(str(src), str(src / "libero_norm.json"), str(src), vlm=str(tiny_smolvlm))
     assert (src / "model.safetensors").read_bytes() == before
+
+
+@pytest.mark.parametrize(
+    "text,message",
+    [
+        ('{"mean": [0.0]}', r"top-level keys \['mean'\]"),
+        ('{"action": {"mean": [0.0], "std": [1.0]}}', r"top-level keys \['action'\]"),  # LeRobot's, no state
+        ('{"norm_stats": {"state": {"mean": [0.0]}}}', r"top-level keys \['norm_stats'\]"),  # no actions
+        ("[1, 2, 3]", r"top-level keys \[\]"),
+        ("mean: 0", "cannot be read as JSON"),
+    ],
+)
+def test_refuses_a_stats_file_of_neither_format(tmp_path, tiny_smolvlm, text, message):
+    src, _ = upstream_checkpoint(tmp_path / "up", tiny_smolvlm)
+    (tmp_path / "stats.json").write_text(text)
+    with pytest.raises(ValueError, match=message) as e:
+        main([str(src), "--norm-stats", str(tmp_path / "stats.json"), "--out", str(tmp_path / "c")])
+    for accepted in ("{'norm_stats': {'state': …, 'actions': …}}", "meta/stats.json holding both"):
+        assert accepted in str(e.value)  # both formats named
+    assert not (tmp_path / "c").exists()
+
+
+@pytest.mark.parametrize(
+    "cameras,config,message",
+    [
+        ("wrist", {}, r"unknown camera\(s\) \['wrist'\].*--cameras image for a single-view"),
+        ("image,observation.images.image", {}, "a camera given twice"),
+        ("image,image2", {"num_views": 1}, "num_views=1 view slots: give at most 1"),
+    ],
+)
+def test_refuses_cameras_the_config_cannot_take(tmp_path, tiny_smolvlm, cameras, config, message):
+    src, _ = upstream_checkpoint(tmp_path / "up", tiny_smolvlm, **config)
+    with pytest.raises(ValueError, match=message):
+        convert(str(src), str(src / "libero_norm.json"), str(tmp_path / "c"), str(tiny_smolvlm), cameras)
+    assert not (tmp_path / "c").exists()

@@ -18,7 +18,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file
 
 from .checks import check_weight_names
-from .configuration_simvla import VLM_SUBDIR, SimVLAConfig
+from .configuration_simvla import VLM_SUBDIR, SimVLAConfig, renamed_fields_warn
 
 logger = logging.getLogger(__name__)
 
@@ -39,8 +39,9 @@ def resolve_checkpoint_dir(name_or_path, **hub_kwargs) -> Path:
         ) from e
 
 
-def load_config(path: Path) -> SimVLAConfig:
-    """Read config.json, refusing other policy types with a clear message before draccus sees it."""
+def load_config(path: Path, warn_renames: bool = True) -> SimVLAConfig:
+    """Read config.json, refusing other policy types with a clear message before draccus sees it.
+    `warn_renames=False` for a file already parsed once (by LeRobot), so a renamed field warns once."""
     config_file = path / "config.json"
     if not config_file.is_file():
         raise FileNotFoundError(f"{config_file} not found: not a LeRobot policy checkpoint")
@@ -53,7 +54,8 @@ def load_config(path: Path) -> SimVLAConfig:
             f"{path} holds a policy of type {kind!r}, not 'simvla'; load it with that policy's class"
         )
     try:
-        return SimVLAConfig.from_pretrained(path)
+        with renamed_fields_warn(warn_renames):
+            return SimVLAConfig.from_pretrained(path)
     except DecodingError as e:
         raise ValueError(
             f"{config_file} does not parse under this LeRobot ({lerobot.__version__}): "
@@ -65,7 +67,8 @@ def load_config(path: Path) -> SimVLAConfig:
 
 def load_weights(policy: torch.nn.Module, file: Path, strict: bool = True, adapt=None) -> None:
     """Load model.safetensors, turning every way it can fail into an error that names the problem.
-    `adapt(weights) -> weights` runs in between (a fine-tune onto another embodiment: embodiment.py)."""
+    `adapt(weights, the model's own state dict) -> weights` runs in between (a fine-tune onto another
+    embodiment: embodiment.FineTune)."""
     if not file.is_file():
         raise FileNotFoundError(f"weights file {file} not found")
     try:
@@ -75,7 +78,7 @@ def load_weights(policy: torch.nn.Module, file: Path, strict: bool = True, adapt
             f"{file} is truncated or corrupt ({e}); re-download or re-save the checkpoint"
         ) from e
     if adapt is not None:
-        weights = adapt(weights)
+        weights = adapt(weights, policy.state_dict())
     try:
         missing, unexpected = policy.load_state_dict(weights, strict=False)
     except RuntimeError as e:  # size mismatches

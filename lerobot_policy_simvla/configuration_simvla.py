@@ -6,6 +6,8 @@ T8 = Table 8 (Galaxea recipe), "authors" = the authors' public code where the pa
 code; the value that reproduces theirs is given.
 """
 
+import contextlib
+import contextvars
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,8 +24,19 @@ HEAD_FIELDS = ("head_hidden_size", "head_depth", "head_num_heads")  # what a pre
 EMPTY_CAMERA_PREFIX = "observation.images.empty_camera_"  # SmolVLA's and pi0's empty-camera names
 VLM_SUBDIR = "vlm"  # VLM config + tokenizer inside every checkpoint: it rebuilds without the base VLM
 logger = logging.getLogger(__name__)
+_WARN_RENAMES = contextvars.ContextVar("simvla_warn_renames", default=True)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@contextlib.contextmanager
+def renamed_fields_warn(warn: bool):
+    """Whether configs built inside warn of their renamed fields (off for a file read a second time)."""
+    token = _WARN_RENAMES.set(warn)
+    try:
+        yield
+    finally:
+        _WARN_RENAMES.reset(token)
 
 
 @OptimizerConfig.register_subclass("simvla_adamw_fused")
@@ -172,12 +185,13 @@ class SimVLAConfig(PreTrainedConfig):
                 "context_attends_actions=True (its old name: a config saved before the rename) and "
                 "prefix_cache=True disagree: keep only prefix_cache"
             )
-        logger.warning(
-            "context_attends_actions is now prefix_cache: read context_attends_actions=%s as prefix_cache=%s "
-            "(saving the checkpoint again writes the new name)",
-            self.context_attends_actions,
-            prefix_cache,
-        )
+        if _WARN_RENAMES.get():
+            logger.warning(
+                "context_attends_actions is now prefix_cache: read context_attends_actions=%s as "
+                "prefix_cache=%s (saving the checkpoint again writes the new name)",
+                self.context_attends_actions,
+                prefix_cache,
+            )
         self.prefix_cache, self.context_attends_actions = prefix_cache, None
 
     def _fill_head_from_preset(self) -> None:

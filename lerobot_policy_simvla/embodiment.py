@@ -67,6 +67,31 @@ def follow_the_dataset(config: SimVLAConfig, saved: SimVLAConfig, dataset_meta) 
     return ", ".join(changes)
 
 
+class FineTune:
+    """One fine-tune (lerobot-train --policy.path onto a dataset): `config` follows the dataset when this is
+    built, and `adapt` moves the checkpoint's weights onto the new layout when it changed."""
+
+    def __init__(self, config: SimVLAConfig, saved: SimVLAConfig, dataset_meta):
+        self.config, self.saved = config, saved
+        self.new_layout = follow_the_dataset(config, saved, dataset_meta)
+
+    def adapt(self, weights: dict[str, Tensor], fresh: dict[str, Tensor]) -> dict[str, Tensor]:
+        if self.new_layout is None:
+            return weights
+        weights, notes = adapt_weights(weights, fresh, self.saved, self.config)
+        logger.warning(
+            "fine-tuning onto a new embodiment (%s): %s; every other tensor is the checkpoint's",
+            self.new_layout,
+            "; ".join(notes),
+        )
+        return weights
+
+
+def plan_fine_tune(config: SimVLAConfig, saved: SimVLAConfig, dataset_meta) -> FineTune | None:
+    """The fine-tune this load is, or None: a plain load or a resume, where the checkpoint must fit."""
+    return FineTune(config, saved, dataset_meta) if is_fine_tune(dataset_meta) else None
+
+
 def adapt_weights(
     weights: dict[str, Tensor], fresh: dict[str, Tensor], saved: SimVLAConfig, config: SimVLAConfig
 ) -> tuple[dict[str, Tensor], list[str]]:

@@ -10,6 +10,7 @@ inputs (`prepare_inputs`), the receding-horizon action queue, optimizer groups, 
 (training_schedule.py), checkpoint I/O (checkpoint.py).
 """
 
+import copy
 import logging
 from collections import deque
 from dataclasses import dataclass
@@ -45,7 +46,7 @@ from .checks import (
 from .compat import install_lerobot_patches, save_base_policy
 from .configuration_simvla import SimVLAConfig
 from .cuda_graph import CUDAGraphed
-from .embodiment import adapt_weights, follow_the_dataset, is_fine_tune
+from .embodiment import plan_fine_tune
 from .precision import inference_weights_bf16, probe_hardware
 from .processor_simvla import check_saved_processors
 from .training_schedule import TrainingSchedule
@@ -434,23 +435,15 @@ class SimVLAPolicy(PreTrainedPolicy):
             local_files_only=local_files_only,
             token=token,
         )
-        saved, config = load_config(path), config or load_config(path)
-        fine_tune = is_fine_tune(dataset_meta)
-        new_layout = follow_the_dataset(config, saved, dataset_meta) if fine_tune else None
-        check_same_model(config, saved, fine_tune)
+        # LeRobot's loaders pass the config they parsed (with the command line's overrides): `saved` is the
+        # file's own, against which the config and a fine-tune are checked; its rename warnings were shown
+        saved = load_config(path, warn_renames=config is None)
+        config = config if config is not None else copy.deepcopy(saved)
+        fine_tune = plan_fine_tune(config, saved, dataset_meta)
+        check_same_model(config, saved, fine_tune is not None)
         check_saved_processors(path, saved)  # lerobot-eval loads them next, without any check of its own
         policy = cls(config, vlm_dir=vlm_dir_of(path), dataset_meta=dataset_meta if fine_tune else None)
-
-        def adapt(weights):
-            weights, notes = adapt_weights(weights, policy.state_dict(), saved, config)
-            logger.warning(
-                "fine-tuning onto a new embodiment (%s): %s; every other tensor is the checkpoint's",
-                new_layout,
-                "; ".join(notes),
-            )
-            return weights
-
-        load_weights(policy, path / "model.safetensors", strict=strict, adapt=adapt if new_layout else None)
+        load_weights(policy, path / "model.safetensors", strict=strict, adapt=fine_tune and fine_tune.adapt)
         policy.to(config.device)
         policy.eval()
         return policy

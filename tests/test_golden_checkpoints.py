@@ -97,3 +97,19 @@ def test_a_renamed_field_of_an_old_checkpoint_loads_under_its_new_name(tmp_path,
     with pytest.raises(ParsingError) as err:  # draccus's, around the config's ValueError
         PreTrainedConfig.from_pretrained(FIXTURES / "concat", cli_overrides=["--prefix_cache=true"])
     assert "disagree: keep only prefix_cache" in str(err.value.__cause__)
+
+
+def test_a_renamed_field_warns_once_per_load(caplog):
+    """lerobot-eval parses config.json, then hands that config to from_pretrained, which reads the file
+    again as the saved config to check against: the rename is one warning, not two. So is a load given no
+    config (one parse, whose copy is the config)."""
+    from lerobot.configs import PreTrainedConfig
+
+    path, warning = FIXTURES / "concat", "context_attends_actions is now prefix_cache"
+    with caplog.at_level("WARNING"):
+        SimVLAPolicy.from_pretrained(path, config=PreTrainedConfig.from_pretrained(path))
+    assert caplog.text.count(warning) == 1
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        policy = SimVLAPolicy.from_pretrained(path)
+    assert caplog.text.count(warning) == 1 and policy.config.prefix_cache is False

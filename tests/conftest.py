@@ -39,6 +39,13 @@ def cpu_kind() -> str:
     return f"{vendor}-{cpu.cpu_isa}{units}"
 
 
+def pin_for_this_cpu(file: Path) -> Path:
+    """`file`'s pin for this kind of CPU (`name.<cpu kind>.safetensors` beside it) where one was made, else
+    `file`, the reference pin, checked within float rounding here."""
+    own = file.with_name(f"{file.stem}.{cpu_kind()}{file.suffix}")
+    return own if own.exists() else file
+
+
 def assert_pinned(actual: torch.Tensor, file: Path, key: str) -> None:
     """`actual` equals tensor `key` of the pinned safetensors `file` bit for bit on the kind of CPU the pin
     was made on (its metadata "cpu"), and within float rounding (1e-5) on any other kind."""

@@ -11,7 +11,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
-from conftest import TWO_STEPS, assert_pinned, run_cli
+from conftest import TWO_STEPS, assert_pinned, pin_for_this_cpu, run_cli
 from safetensors.torch import load_file
 
 from lerobot_policy_simvla import SimVLAConfig, SimVLAPolicy
@@ -19,8 +19,9 @@ from lerobot_policy_simvla import SimVLAConfig, SimVLAPolicy
 FIXTURES = Path(__file__).parent / "fixtures"
 FINE_TUNING_DOC = Path(__file__).parents[1] / "docs" / "fine_tuning.md"
 # model.safetensors of the 2-step fine-tune below (golden concat checkpoint → its own layout), pinned at
-# commit 331c418, before embodiment.py, on the CPU kind its metadata names: a same-layout fine-tune changes
-# no bit.
+# commit 331c418, before embodiment.py, on the CPU kind its metadata names (AuthenticAMD-AVX2); the pin for
+# AuthenticAMD-AVX512-AVX512BF16 beside it was made at c3f6174 (the run at HEAD differed from the AVX2 pin by
+# 1.1e-5 there, the same as c3f6174's). A same-layout fine-tune changes no bit.
 PINNED = FIXTURES / "same_layout_fine_tune.safetensors"
 ROBOTS = {  # name: (cameras, state = action dim, fps)
     "so101": (["front", "wrist"], 6, 30),
@@ -96,9 +97,10 @@ def test_a_same_layout_fine_tune_is_bit_identical_to_before(tiny_dataset, tmp_pa
     tuned, log = fine_tune(golden, tiny_dataset, tmp_path / "ft", "--policy.dtype=float32")
     assert "new embodiment" not in log
     weights = load_file(tuned / "model.safetensors")
-    assert weights.keys() == load_file(PINNED).keys()
+    pin = pin_for_this_cpu(PINNED)
+    assert weights.keys() == load_file(pin).keys()
     for name, tensor in weights.items():
-        assert_pinned(tensor, PINNED, name)
+        assert_pinned(tensor, pin, name)
 
 
 def replay_eval(checkpoint: Path, root: Path, out: Path) -> dict:

@@ -5,9 +5,11 @@ keep them bit-identical; re-pin a fixture only with the reason written here.
 Each variant's `expected_actions.safetensors` was pinned on a Xeon with AMX (its metadata, added later without
 touching a tensor: cpu GenuineIntel-AVX512-AMX, code 2af1acd). Float results differ in the last bits between
 kinds of CPU, so `expected_actions.<cpu kind>.safetensors` pins the same observation and noise on another kind
-(its metadata names the kind and the code: AuthenticAMD-AVX2, at 331c418, when a session first ran on an AMD
-EPYC). A pin is checked bit for bit on the kind its metadata names, and within float rounding on any other
-(conftest.assert_pinned, conftest.cpu_kind: a Xeon without AMX is another kind than one with it).
+(its metadata names the kind and the code): AuthenticAMD-AVX2 at 331c418, when a session first ran on an AMD
+EPYC, and AuthenticAMD-AVX512-AVX512BF16 at c3f6174, made with that revision's code on an AMD EPYC of family
+26 (Zen 5). A pin is checked bit for bit on the kind its metadata names, and within float rounding on any
+other (conftest.pin_for_this_cpu, conftest.assert_pinned, conftest.cpu_kind: a Xeon without AMX is another
+kind than one with it).
 
 History: made at commit 2af1acd (before the model moved into `SimVLAPolicy.model`), loaded since with the
 weight-name mapping of that time and its actions checked unchanged; converted to today's names by loading
@@ -19,7 +21,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import assert_pinned, cpu_kind
+from conftest import assert_pinned, pin_for_this_cpu
 from safetensors.torch import load_file
 
 from lerobot_policy_simvla import SimVLAPolicy
@@ -34,8 +36,7 @@ def test_golden_checkpoint_predicts_the_same_actions(variant):
     from lerobot.policies.factory import make_pre_post_processors
 
     path = FIXTURES / variant
-    pin = path / f"expected_actions.{cpu_kind()}.safetensors"
-    pin = pin if pin.exists() else path / "expected_actions.safetensors"
+    pin = pin_for_this_cpu(path / "expected_actions.safetensors")
     expected = load_file(pin)
     policy = SimVLAPolicy.from_pretrained(path)  # strict: every weight must land
     assert int(policy.training_forward_passes) == 7

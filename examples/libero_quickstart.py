@@ -1,16 +1,21 @@
 """Offline quick-start: scripted LIBERO demos → a small SimVLA trained with lerobot-train →
 lerobot-eval in LIBERO, for the trained policy and for the same policy untrained (same episodes).
 
-    python examples/libero_quickstart.py                 # the default run (26 min on a 2-core AMD EPYC, fp32)
+    python examples/libero_quickstart.py                 # the default run (times below)
     # smoke test:
     python examples/libero_quickstart.py --episodes 2 --steps 20 --eval-episodes 1 --episode-length 30
     # any --policy.* flag:
     python examples/libero_quickstart.py --out outputs/qs_prefix --policy.prefix_cache=true
 
-Stage times, measured from a clean clone with the default workload (README, docs/quickstart_results.json):
-on a 2-core AMD EPYC without bf16 units (dtype=auto trains in fp32), 2026-12-22: record 6.0 min, train
-9.7 min, evaluate 4.5 + 6.0 min, 26.4 min in all; on a 2-core Xeon with AMX (bf16), 2026-12-13: 6, 12, 3 and
-3-9 min. Recording and evaluation are the LIBERO simulator's time.
+Stage times in minutes, measured from a clean clone with the default workload on a 2-core CPU (README,
+docs/quickstart_results.json):
+  AMD EPYC (Zen 5, AVX-512; bf16 native: AVX512-BF16), 2026-12-24, bfloat16 (dtype=auto): record 3.8,
+    train 5.0, evaluate 2.9 + 3.0, 14.8 min in all
+  AMD EPYC (Zen 3, AVX2; bf16 not native), 2026-12-22, float32 (dtype=auto): record 6.0, train 9.7,
+    evaluate 4.5 + 6.0, 26.4 min in all
+  Intel Xeon with AMX (bf16 native), 2026-12-13, bfloat16 (then the default): record 6, train 12,
+    evaluate 3 + 3–9, 24–30 min in all
+Recording and evaluation are the LIBERO simulator's time.
 
 Everything lands in --out: dataset/, tiny_vlm/, train/ (checkpoints), untrained/ (the same checkpoint with
 freshly initialised weights), eval/ and eval_untrained/ (videos, eval_info.json) and summary.json.

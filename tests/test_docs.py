@@ -400,3 +400,46 @@ def test_no_paragraph_is_written_twice():
                 twice.append(f"{where} repeats {first[text]}: {text[:90]}…")
             first.setdefault(text, where)
     assert not twice, "paragraphs written twice:\n" + "\n".join(twice)
+
+
+def quickstart_minutes(seconds) -> str:
+    """docs/quickstart_results.json's seconds as the docs give them: to 0.1 min, or whole minutes for a run
+    recorded rounded to the minute (a multiple of 60), or a range "a–b" for a [low, high] pair."""
+    if isinstance(seconds, list):
+        return "–".join(quickstart_minutes(s) for s in seconds)
+    return f"{seconds // 60}" if seconds % 60 == 0 else f"{seconds / 60:.1f}"
+
+
+def test_the_quickstart_times_in_the_docs_are_those_of_its_results_json():
+    """Each run of docs/quickstart_results.json is a row of the README's table and a line of the script's
+    docstring, with its CPU, date, precision and stage times."""
+    import json
+
+    runs = json.loads((ROOT / "docs" / "quickstart_results.json").read_text())["runs"]
+    readme, script = (
+        (ROOT / "README.md").read_text(),
+        (ROOT / "examples" / "libero_quickstart.py").read_text(),
+    )
+    stages = ("record_s", "train_s", "eval_trained_s", "eval_untrained_s")
+    for run in runs:
+        m = {stage: quickstart_minutes(run[stage]) for stage in stages}
+        low_high = [[s] * 2 if isinstance(s, int) else s for s in (run[stage] for stage in stages)]
+        total = quickstart_minutes(run.get("total_s") or [sum(pair[i] for pair in low_high) for i in (0, 1)])
+        if len(set(total.split("–"))) == 1:
+            total = total.split("–")[0]
+        success = " / ".join(
+            f"{100 * k // n} % ({k}/{n})" for k, n in (run["success_trained"], run["success_untrained"])
+        )
+        cpu = run["cpu"].removeprefix("2-core ")
+        row = (
+            f"| {cpu}, {run['date']} | {run['precision']} | {m['record_s']} min | {m['train_s']} min | "
+            f"{m['eval_trained_s']} min | {m['eval_untrained_s']} min | **{total} min** | {success} |"
+        )
+        assert row in readme, f"README.md lacks the quick-start row of {run['date']}:\n{row}"
+        line = (
+            f"{cpu}, {run['date']}, {run['precision']}: record {m['record_s']}, train {m['train_s']}, "
+            f"evaluate {m['eval_trained_s']} + {m['eval_untrained_s']}, {total} min in all"
+        )
+        assert line in " ".join(script.split()), (
+            f"the quick-start's docstring lacks the run of {run['date']}:\n{line}"
+        )

@@ -139,6 +139,7 @@ def build_policy(label: str, device: str, assets: dict[str, Path], options=(), b
             **SIMVLA_VARIANTS[label],
             **overrides,
             inference_bf16=bf16,
+            dtype="float32",  # each row sets its precision from outside (autocast, inference_bf16)
         )
         policy = SimVLAPolicy(cfg)
     elif label == "SmolVLA":

@@ -60,3 +60,25 @@ def test_memory_table_ratios_are_against_the_first_row_that_fit():
     assert rows[0].split(" | ")[2:5] == ["none", "OOM", "—"] and "> 19.0" in rows[0]
     assert "checkpointing (ref)" in rows[1] and rows[1].endswith("| 1.00× | 1.00× |")
     assert rows[2].endswith("| 0.75× | 0.75× |")
+
+
+def test_a_simvla_row_computes_in_the_precision_the_benchmark_gives_it(tmp_path, monkeypatch):
+    """Each row's precision is set from outside (an autocast for the bf16 training rows), so a SimVLA row
+    must not choose its own: with `dtype="auto"` its fp32 training row ran the policy's bf16 autocast on a
+    CPU with bf16 units. A bf16-native probe here, and the fp32 row's Linear layers must compute in fp32."""
+    import common  # benchmarks/
+
+    from lerobot_policy_simvla import precision
+
+    native = precision.Hardware("cpu", "a CPU with AMX", cpu_isa="AVX512", cpu_amx=True)
+    monkeypatch.setattr(precision, "probe_hardware", lambda device: native)
+    assets = common.build_assets(tmp_path)
+    common.toy_vlms(assets)
+    policy, pre = common.build_policy("SimVLA-S", "cpu", assets)
+    policy.train()
+    dtypes = set()
+    for module in policy.modules():
+        if isinstance(module, torch.nn.Linear):
+            module.register_forward_hook(lambda m, i, out: dtypes.add(out.dtype))
+    policy.forward(pre(common.raw_observation(2, chunk=policy.config.chunk_size)))
+    assert dtypes == {torch.float32}

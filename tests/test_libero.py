@@ -51,6 +51,26 @@ def _run(args: list[str], timeout: int = 600) -> subprocess.CompletedProcess:
     return proc
 
 
+def one_short_episode(checkpoint: Path, out: Path, *flags: str) -> subprocess.CompletedProcess:
+    """The plain `lerobot-eval --env.type=libero` of a checkpoint: one 10-step episode of libero_spatial
+    task 0, into `out`."""
+    return _run(
+        [
+            LEROBOT_EVAL,
+            f"--policy.path={checkpoint}",
+            *flags,
+            "--env.type=libero",
+            "--env.task=libero_spatial",
+            "--env.task_ids=[0]",
+            "--env.episode_length=10",
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            "--eval.use_async_envs=false",
+            f"--output_dir={out}",
+        ]
+    )
+
+
 @pytest.fixture(scope="module")
 def sandbox(tmp_path_factory):
     """HOME, LIBERO config and HF caches in a tmp dir; headless rendering; hub off; plugins importable.
@@ -317,20 +337,7 @@ def test_converted_authors_checkpoint_runs_in_lerobot_eval(sandbox, tiny_smolvlm
 
     src, _ = upstream_checkpoint(tmp_path / "upstream", tiny_smolvlm)
     out = convert(str(src), str(src / "libero_norm.json"), str(tmp_path / "converted"), vlm=str(tiny_smolvlm))
-    _run(
-        [
-            LEROBOT_EVAL,
-            f"--policy.path={out}",
-            "--env.type=libero",
-            "--env.task=libero_spatial",
-            "--env.task_ids=[0]",
-            "--env.episode_length=10",
-            "--eval.n_episodes=1",
-            "--eval.batch_size=1",
-            "--eval.use_async_envs=false",
-            f"--output_dir={tmp_path / 'eval'}",
-        ]
-    )
+    one_short_episode(out, tmp_path / "eval")
     overall = json.loads((tmp_path / "eval" / "eval_info.json").read_text())["overall"]
     assert set(overall) >= EVAL_INFO_FIELDS and overall["n_episodes"] == 1
 

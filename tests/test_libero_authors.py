@@ -13,7 +13,7 @@ import pytest
 from conftest import run_cli
 from packaging.requirements import Requirement
 from test_convert import upstream_checkpoint
-from test_libero import LEROBOT_EVAL, _run, sandbox  # noqa: F401  (sandbox: the offline LIBERO fixture)
+from test_libero import one_short_episode, sandbox  # noqa: F401  (sandbox: the offline LIBERO fixture)
 
 PYPROJECT = Path(__file__).parents[1] / "pyproject.toml"
 CAMERAS = ["observation.images.image", "observation.images.image2"]
@@ -33,21 +33,7 @@ def test_a_single_view_conversion_runs_in_lerobot_eval_with_one_view_reaching_th
     convert = run_cli("simvla-convert", str(src), *flags)
     assert "assumed two views" not in convert.stdout
     monkeypatch.setenv("SIMVLA_VIEW_PROBE", str(probe))
-    _run(
-        [
-            LEROBOT_EVAL,
-            f"--policy.path={out}",
-            "--discover_packages_path=simvla_view_probe",
-            "--env.type=libero",
-            "--env.task=libero_spatial",
-            "--env.task_ids=[0]",
-            "--env.episode_length=10",
-            "--eval.n_episodes=1",
-            "--eval.batch_size=1",
-            "--eval.use_async_envs=false",
-            f"--output_dir={tmp_path / 'eval'}",
-        ]
-    )
+    one_short_episode(out, tmp_path / "eval", "--discover_packages_path=simvla_view_probe")
     assert json.loads((tmp_path / "eval" / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
     chunks = [json.loads(line) for line in probe.read_text().splitlines()]
     assert len(chunks) == 2  # 10 steps, 5 actions executed per chunk: one VLM pass per chunk

@@ -82,3 +82,20 @@ def test_a_simvla_row_computes_in_the_precision_the_benchmark_gives_it(tmp_path,
             module.register_forward_hook(lambda m, i, out: dtypes.add(out.dtype))
     policy.forward(pre(common.raw_observation(2, chunk=policy.config.chunk_size)))
     assert dtypes == {torch.float32}
+
+
+def test_with_no_precision_flag_the_benchmark_runs_what_the_device_computes_natively(monkeypatch):
+    """--precisions native (the default): fp32, plus bf16 where bf16 is native; elsewhere the skipped bf16
+    rows are named with the capability that decided (bench.py adds the measured GEMM rates)."""
+    import common  # benchmarks/
+
+    from lerobot_policy_simvla.precision import Hardware
+
+    epyc = Hardware("cpu", "AMD EPYC", cpu_isa="AVX2")
+    monkeypatch.setattr(common, "probe_hardware", lambda device: epyc)
+    precisions, skipped = common.precisions_to_run("native", "cpu")
+    assert precisions == ["fp32"] and "bf16 rows" in skipped and "AVX2 without AMX or AVX512-BF16" in skipped
+    assert common.precisions_to_run("fp32,bf16", "cpu") == (["fp32", "bf16"], None)  # asked for: both
+    zen5 = Hardware("cpu", "AMD EPYC", cpu_isa="AVX512", cpu_avx512_bf16=True)
+    monkeypatch.setattr(common, "probe_hardware", lambda device: zen5)
+    assert common.precisions_to_run("native", "cpu") == (["fp32", "bf16"], None)

@@ -74,7 +74,8 @@ def count(file: str, source: str) -> Counter:
                     role_of_line[line] = inner
             visit(child, inner)
 
-    visit(tree, FILE_ROLES.get(file, "LeRobot glue"))
+    file_role = FILE_ROLES.get(file, "LeRobot glue")
+    visit(tree, file_role)
     docs = docstring_lines(tree)
     counts = Counter()
     for number, line in enumerate(source.splitlines(), 1):
@@ -83,7 +84,7 @@ def count(file: str, source: str) -> Counter:
         if number in docs or line.strip().startswith("#"):
             counts["docs and comments"] += 1
         else:
-            counts[role_of_line.get(number, FILE_ROLES.get(file, "LeRobot glue"))] += 1
+            counts[role_of_line.get(number, file_role)] += 1
     return counts
 
 

@@ -423,10 +423,10 @@ def test_the_quickstart_times_in_the_docs_are_those_of_its_results_json():
     stages = ("record_s", "train_s", "eval_trained_s", "eval_untrained_s")
     for run in runs:
         m = {stage: quickstart_minutes(run[stage]) for stage in stages}
-        low_high = [[s] * 2 if isinstance(s, int) else s for s in (run[stage] for stage in stages)]
-        total = quickstart_minutes(run.get("total_s") or [sum(pair[i] for pair in low_high) for i in (0, 1)])
-        if len(set(total.split("–"))) == 1:
-            total = total.split("–")[0]
+        # a run without total_s: the sum of its stages, a range where a stage was recorded as one
+        ranges = [run[stage] if isinstance(run[stage], list) else [run[stage]] * 2 for stage in stages]
+        low, high = (sum(r[i] for r in ranges) for i in (0, 1))
+        total = quickstart_minutes(run.get("total_s") or (low if low == high else [low, high]))
         success = " / ".join(
             f"{100 * k // n} % ({k}/{n})" for k, n in (run["success_trained"], run["success_untrained"])
         )

@@ -144,7 +144,7 @@ def main(argv=None):
         for lb in labels
         if "prefix-cache" in lb
     }
-    not_trained.update({lb: "an inference path" for lb in labels if lb in CUDA_ONLY})
+    not_trained.update({lb: "an inference path" for lb in labels if lb in CUDA_ONLY | common.ONNX_ROWS})
     if args.skip_train:
         jobs, not_trained = [], dict.fromkeys(labels, "--skip-train")
     elif args.quick:
@@ -189,7 +189,9 @@ def main(argv=None):
             measured = {"rollout": {" ".join(k): v for k, v in results.items()}}
         else:
             gemm_n = 256 if args.tiny else 2048  # a bf16 2048³ GEMM takes minutes on a CPU without bf16 units
+            onnx_rows = any(lb in common.ONNX_ROWS for lb in labels)
             gemm_start = inference.gemm_gflops(args.device, gemm_n, precisions)
+            gemm_start |= inference.ort_gemm_gflops(gemm_n) if onnx_rows else {}
             log(f"GEMM 2048³: {gemm_start}")
             train = training.run_training(jobs, args.device, assets, steps, warmup, args.mem_cap_gb, tmp, log)
             measured = {"train": {" ".join([k[0], k[1], *k[2]]): v for k, v in train.items()}}
@@ -201,6 +203,7 @@ def main(argv=None):
                     labels, args.device, assets, repeats, log, profile, args.tiny, precisions
                 )
                 gemm_end = inference.gemm_gflops(args.device, gemm_n, precisions)
+                gemm_end |= inference.ort_gemm_gflops(gemm_n) if onnx_rows else {}
                 gemm = {"gemm_start": gemm_start, "gemm_end": gemm_end}
                 info["load_avg_end"] = os.getloadavg()
                 text = report.speed_report(

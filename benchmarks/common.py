@@ -32,10 +32,19 @@ SIMVLA_VARIANTS = {
     "SimVLA-L compiled": dict(head_size="large", compile_model=True),
     "SimVLA-S cuda-graph": dict(head_size="small", cuda_graph=True),  # --device cuda only
     "SimVLA-L cuda-graph": dict(head_size="large", cuda_graph=True),
+    # SimVLA 2.0 at the paper size: SigLIP2-L/16 at 256 px (256 tokens a view), no LM, the large head
+    "SimVLA2-L": dict(head_size="large", type="simvla2"),
+    # simvla-export's graphs in ONNX Runtime (fp32; int8: the velocity graph quantised), exported by the row
+    "SimVLA-S onnx": dict(head_size="small", runtime="onnxruntime"),
+    "SimVLA-S onnx int8": dict(head_size="small", runtime="onnxruntime"),
+    "SimVLA-L onnx": dict(head_size="large", runtime="onnxruntime"),
+    "SimVLA-L onnx int8": dict(head_size="large", runtime="onnxruntime"),
 }
 CUDA_ONLY = {lb for lb, overrides in SIMVLA_VARIANTS.items() if overrides.get("cuda_graph")}
-# A graph replay or compiled kernels dispatch no aten ops for the FLOP counter: those rows use the model.
-NOT_COUNTED = CUDA_ONLY | {lb for lb, overrides in SIMVLA_VARIANTS.items() if overrides.get("compile_model")}
+ONNX_ROWS = {lb for lb, overrides in SIMVLA_VARIANTS.items() if overrides.get("runtime") == "onnxruntime"}
+# A graph replay, compiled kernels or ONNX Runtime dispatch no aten ops for the FLOP counter: the model's.
+COMPILED = {lb for lb, overrides in SIMVLA_VARIANTS.items() if overrides.get("compile_model")}
+NOT_COUNTED = CUDA_ONLY | ONNX_ROWS | COMPILED
 BASELINES = ("SmolVLA", "X-VLA")
 # Training-memory options (`--memory-options`), each a set of SimVLA config overrides; same math.
 MEMORY_OPTIONS = {
@@ -61,7 +70,12 @@ def build_assets(root: Path) -> dict[str, Path]:
         "simvla_vlm": root / "smolvlm_500m",
         "smolvla_vlm": root / "smolvlm2_500m",
         "xvla_tok": root / "bart_tok",
+        "simvla2_vision": root / "siglip2_large",
+        "simvla2_tokenizer": root / "bert_uncased_wordpiece",
     }
+    # SimVLA 2.0's tower (google/siglip2-large-patch16-256) and a tokenizer of bert-base-uncased's size
+    ov.siglip2_large_vision_dir(dirs["simvla2_vision"])
+    ov.build_wordpiece_tokenizer(dirs["simvla2_tokenizer"], vocab_size=ov.BERT_UNCASED_VOCAB)
     # SimVLA's default backbone, SmolVLM-500M-Instruct (Idefics3).
     ov.smolvlm_500m_config().save_pretrained(dirs["simvla_vlm"])
     smol_tok.save_pretrained(dirs["simvla_vlm"])
@@ -129,19 +143,30 @@ def build_policy(label: str, device: str, assets: dict[str, Path], options=(), b
     inputs, outputs = _features()
     kw = dict(device=device, input_features=inputs, output_features=outputs)
     if label in SIMVLA_VARIANTS:
-        from lerobot_policy_simvla import SimVLAConfig, SimVLAPolicy
+        from lerobot_policy_simvla import SimVLA2Config, SimVLA2Policy, SimVLAConfig, SimVLAPolicy
 
         overrides = {k: v for name in options for k, v in MEMORY_OPTIONS[name].items()}
-        cfg = SimVLAConfig(
-            vlm_model_name=str(assets["simvla_vlm"]),
+        row = dict(SIMVLA_VARIANTS[label])
+        if row.pop("type", "simvla") == "simvla2":
+            config_class, policy_class = SimVLA2Config, SimVLA2Policy
+            sources = dict(
+                vlm_model_name=str(assets["simvla2_vision"]), tokenizer_name=str(assets["simvla2_tokenizer"])
+            )
+        else:
+            config_class, policy_class = SimVLAConfig, SimVLAPolicy
+            sources = dict(vlm_model_name=str(assets["simvla_vlm"]))
+        cfg = config_class(
+            **sources,
             load_vlm_weights=False,
             **kw,
-            **SIMVLA_VARIANTS[label],
+            **row,
             **overrides,
             inference_bf16=bf16,
             dtype="float32",  # each row sets its precision from outside (autocast, inference_bf16)
         )
-        policy = SimVLAPolicy(cfg)
+        policy = policy_class(cfg)
+        if label in ONNX_ROWS:
+            policy = exported_policy(policy, "int8" in label)
     elif label == "SmolVLA":
         from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
         from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
@@ -168,6 +193,19 @@ def build_policy(label: str, device: str, assets: dict[str, Path], options=(), b
     policy.to(device).eval()
     pre, _ = make_pre_post_processors(cfg, dataset_stats=_dummy_stats())
     return policy, pre
+
+
+def exported_policy(policy, int8: bool):
+    """`policy` (runtime='onnxruntime') saved, exported by simvla-export (`int8`: its velocity graph
+    quantised) and loaded back, as a user deploys it; the checkpoint lives in a temporary directory."""
+    import tempfile
+
+    from lerobot_policy_simvla.tools.export_onnx import export
+
+    checkpoint = Path(tempfile.mkdtemp(prefix="simvla_onnx_")) / "pretrained_model"
+    policy.save_pretrained(checkpoint)
+    export(str(checkpoint), int8=int8)
+    return type(policy).from_pretrained(checkpoint, config=policy.config)
 
 
 def n_params(module, trainable_only=False) -> int:
@@ -241,7 +279,7 @@ def toy_vlms(assets: dict[str, Path]) -> None:
     """Overwrite the real-size VLM configs that `build_assets` wrote with tiny ones of the same
     classes: SimVLA's Idefics3 at 384 px (36 tokens per view, as SmolVLM-500M), SmolVLA's SmolVLM2 at 512 px
     (64 tokens per view, as SmolVLM2-500M)."""
-    from transformers import SmolVLMConfig
+    from transformers import SiglipVisionConfig, SmolVLMConfig
 
     from lerobot_policy_simvla.tools import offline_vlm as ov
 
@@ -252,6 +290,9 @@ def toy_vlms(assets: dict[str, Path]) -> None:
         cfg = ov.tiny_smolvlm_config(vocab, image_token, image_size=size, **kw)
         cfg.vision_config.patch_size, cfg.scale_factor = 16, 4  # the real models' grid: 384 px → 6 × 6
         cfg.save_pretrained(assets[key])
+    # SimVLA 2.0's tower, tiny, on the real grid (256 px / 16 = 256 tokens a view)
+    toy = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2)
+    SiglipVisionConfig(**(ov.SIGLIP2_LARGE_VISION | toy)).save_pretrained(assets["simvla2_vision"])
 
 
 def toy_heads() -> None:

@@ -29,6 +29,44 @@ def gemm_gflops(device: str, n: int = 2048, precisions=("fp32", "bf16")) -> dict
     return out
 
 
+def ort_gemm_gflops(n: int = 2048) -> dict[str, dict[str, float]]:
+    """ONNX Runtime's n³ GEMM with an n × n weight, in fp32 and as simvla-export --int8 quantises it (int8
+    weights, the activation quantised per call): the ceilings of the onnx rows."""
+    import tempfile
+
+    import numpy as np
+    import onnx
+    import onnxruntime
+    from onnx import TensorProto, helper, numpy_helper
+
+    from lerobot_policy_simvla.tools.export_onnx import quantize_int8
+
+    weight = numpy_helper.from_array(np.random.default_rng(0).standard_normal((n, n), np.float32), "w")
+    graph = helper.make_graph(
+        [helper.make_node("MatMul", ["a", "w"], ["y"])],
+        "gemm",
+        [helper.make_tensor_value_info("a", TensorProto.FLOAT, [n, n])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [n, n])],
+        [weight],
+    )
+    out, a = {}, np.random.default_rng(1).standard_normal((n, n), np.float32)
+    with tempfile.TemporaryDirectory() as tmp:
+        fp32, int8 = Path(tmp) / "gemm.onnx", Path(tmp) / "gemm_int8.onnx"
+        onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]), fp32)
+        quantize_int8(fp32, int8)
+        for name, file in (("ort fp32", fp32), ("int8", int8)):
+            session = onnxruntime.InferenceSession(str(file), providers=["CPUExecutionProvider"])
+            session.run(None, {"a": a})
+            times = []
+            for _ in range(5):
+                t = time.perf_counter()
+                session.run(None, {"a": a})
+                times.append(time.perf_counter() - t)
+            best, median = min(times), statistics.median(times)
+            out[name] = {"best": 2 * n**3 / best / 1e9, "median": 2 * n**3 / median / 1e9}
+    return out
+
+
 def top_ops(fn, n: int = 8) -> str:
     """torch.profiler's top ops of one call by self CPU time (compiled code shows as its fused kernels)."""
     from torch.profiler import ProfilerActivity, profile
@@ -50,7 +88,7 @@ def run_inference(labels, device, assets, repeats, log, profile=(), tiny=False, 
     which other rows ran before it in the same process (allocator state, cached kernels, threads)."""
     rows = {label: {} for label in labels}
     for precision in precisions:  # each builds its own policy: SimVLA's bf16 is a build-time switch
-        for label in labels:
+        for label in [lb for lb in labels if precision == "fp32" or lb not in common.ONNX_ROWS]:
             spec = dict(label=label, precision=precision, device=device, repeats=repeats, tiny=tiny)
             spec |= dict(profile=label in profile, assets={k: str(v) for k, v in assets.items()})
             proc = subprocess.run(
@@ -90,7 +128,7 @@ def inference_worker(spec: dict) -> dict:
             "n_action_steps": cfg.n_action_steps,
             "build_s": time.perf_counter() - t,
         }
-        if label in common.SIMVLA_VARIANTS:
+        if label in common.SIMVLA_VARIANTS and cfg.type == "simvla":  # the model is SmolVLM's; 2.0: counted
             row["flop_model"] = simvla_flops(cfg, policy.vlm_config, len(common.CAMERAS))
     else:
         row["bf16_mode"] = common.BF16_MODE["SimVLA" if label in common.SIMVLA_VARIANTS else label]

@@ -39,7 +39,7 @@ def table(rows, train, gemm, labels) -> str:
     for precision in [p for p in ("fp32", "bf16") if p in gemm]:
         ref = rows.get("SmolVLA", {}).get(precision)
         ref_train = train.get(("SmolVLA", precision, ()), {})
-        for label in labels:
+        for label in [lb for lb in labels if precision in rows[lb]]:  # onnx rows: fp32 only
             row, m = rows[label], rows[label][precision]
             counted = row["flop_counted"] / 1e9 if "flop_counted" in row else None
             gflop = row["flop_model"]["total"] / 1e9 if "flop_model" in row else counted
@@ -65,7 +65,7 @@ def table(rows, train, gemm, labels) -> str:
                         _ratio(m["median_s"], ref and ref["median_s"]),
                         _ratio(per_action, ref_action),
                         f"{achieved:.0f}",
-                        f"{100 * achieved / gemm[precision]['best']:.0f} %",
+                        f"{100 * gemm_share(label, row, m['median_s'], gemm, precision):.0f} %",
                         tr_s,
                         tr_ratio,
                         tr_mem,
@@ -75,6 +75,18 @@ def table(rows, train, gemm, labels) -> str:
                 + " |"
             )
     return "\n".join(lines)
+
+
+def gemm_share(label, row, seconds, gemm, precision) -> float:
+    """The chunk's matmul FLOPs over its time, as a share of the GEMM rate of the precision each part runs
+    in: the time its FLOPs take at those rates / the time measured. An int8 onnx row runs the head's Euler
+    steps at the int8 rate and the encoder at the fp32 rate; every other row runs all at `precision`'s."""
+    if "int8" in label and "flop_model" in row:
+        steps = row["flop_model"]["head_all_steps"]
+        ideal = (row["flop_model"]["total"] - steps) / gemm["fp32"]["best"] + steps / gemm["int8"]["best"]
+        return ideal / 1e9 / seconds
+    gflop = row["flop_model"]["total"] / 1e9 if "flop_model" in row else row["flop_counted"] / 1e9
+    return gflop / seconds / gemm[precision]["best"]
 
 
 def memory_table(train) -> str:

@@ -6,6 +6,8 @@ lerobot-eval in LIBERO, for the trained policy and for the same policy untrained
     python examples/libero_quickstart.py --episodes 2 --steps 20 --eval-episodes 1 --episode-length 30
     # any --policy.* flag:
     python examples/libero_quickstart.py --out outputs/qs_prefix --policy.prefix_cache=true
+    # SimVLA 2.0 (a SigLIP tower and a WordPiece tokenizer, both tiny and built offline), same budget:
+    python examples/libero_quickstart.py --policy-type simvla2 --out outputs/libero_quickstart_simvla2
 
 Stage times in minutes, measured from a clean clone with the default workload on a 2-core CPU (README,
 docs/quickstart_results.json):
@@ -60,6 +62,15 @@ def main(argv=None) -> dict:
         "--vlm", default=None, help="VLM hub id or dir (default: a tiny random SmolVLM built offline)"
     )
     p.add_argument("--load-vlm-weights", action="store_true", help="load --vlm's pretrained weights")
+    p.add_argument(
+        "--policy-type",
+        choices=["simvla", "simvla2"],
+        default="simvla",
+        help="simvla2: SimVLA 2.0 (--vlm is then a SigLIP tower; its tokenizer --tokenizer)",
+    )
+    p.add_argument(
+        "--tokenizer", default=None, help="simvla2's tokenizer (default: a WordPiece built offline)"
+    )
     args, train_overrides = p.parse_known_args(argv)
     if any(not a.startswith("--policy.") for a in train_overrides):
         p.error(
@@ -69,7 +80,11 @@ def main(argv=None) -> dict:
     from lerobot_policy_simvla.dataset_tools.libero.offline import prepare_offline_libero
     from lerobot_policy_simvla.dataset_tools.libero.record import DEFAULT_REPO_ID
     from lerobot_policy_simvla.precision import probe_hardware
-    from lerobot_policy_simvla.tools.offline_vlm import build_tiny_smolvlm
+    from lerobot_policy_simvla.tools.offline_vlm import (
+        build_tiny_siglip,
+        build_tiny_smolvlm,
+        build_wordpiece_tokenizer,
+    )
 
     out = args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -91,12 +106,18 @@ def main(argv=None) -> dict:
         print(f"reusing {dataset}")
     times["record_s"] = round(time.monotonic() - t)
 
-    t = stage("2/4 train SimVLA with lerobot-train")
-    vlm = args.vlm or str(build_tiny_smolvlm(out / "tiny_vlm"))
+    label = {"simvla": "SimVLA", "simvla2": "SimVLA 2.0"}[args.policy_type]
+    t = stage(f"2/4 train {label} with lerobot-train")
+    tokenizer = None
+    if args.policy_type == "simvla2":
+        vlm = args.vlm or str(build_tiny_siglip(out / "tiny_siglip"))
+        tokenizer = args.tokenizer or str(build_wordpiece_tokenizer(out / "tiny_wordpiece"))
+    else:
+        vlm = args.vlm or str(build_tiny_smolvlm(out / "tiny_vlm"))
     train = out / "train"
     if not (train / "checkpoints" / "last").exists():
         command = train_command(
-            small_simvla_flags(vlm, args.load_vlm_weights),
+            small_simvla_flags(vlm, args.load_vlm_weights, tokenizer),
             DEFAULT_REPO_ID,
             dataset,
             args.steps,
@@ -123,6 +144,7 @@ def main(argv=None) -> dict:
     cpu = probe_hardware("cpu")
     summary = {
         "cpu": f"{cpu.name} ({cpu.cpu_isa}, bf16 {'native' if cpu.native_bf16()[0] else 'not native'})",
+        "policy_type": args.policy_type,
         "success_rate_pct": results["trained"]["pc_success"],
         "untrained_success_rate_pct": results["untrained"]["pc_success"],
         "eval_episodes": results["trained"]["n_episodes"],
@@ -133,7 +155,7 @@ def main(argv=None) -> dict:
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print(
-        f"\nSimVLA on libero_spatial task 0, {summary['eval_episodes']} episodes: trained "
+        f"\n{label} on libero_spatial task 0, {summary['eval_episodes']} episodes: trained "
         f"{summary['success_rate_pct']:.0f}% success, "
         f"untrained {summary['untrained_success_rate_pct']:.0f}% | "
         f"record {times['record_s']}s, train {times['train_s']}s, eval {times['eval_trained_s']}s + "

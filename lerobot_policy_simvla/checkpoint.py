@@ -11,16 +11,20 @@ from pathlib import Path
 
 import lerobot
 import torch
-from draccus.utils import DecodingError
+from draccus.utils import DecodingError, ParsingError
 from huggingface_hub import snapshot_download
 from huggingface_hub.errors import HFValidationError
 from safetensors import SafetensorError
 from safetensors.torch import load_file
 
 from .checks import check_weight_names
-from .configuration_simvla import VLM_SUBDIR, SimVLAConfig, renamed_fields_warn
+from .compat import renamed_fields_warn
+from .configuration_simvla import VLM_SUBDIR, SimVLAConfig
+from .configuration_simvla2 import SimVLA2Config
 
 logger = logging.getLogger(__name__)
+CONFIG_CLASSES = {"simvla": SimVLAConfig, "simvla2": SimVLA2Config}  # the policy types of this plugin
+HUB_FILES = ["*.json", "*.safetensors", "*.md", "onnx/*"]  # what a hub checkpoint downloads (simvla-export)
 
 
 def resolve_checkpoint_dir(name_or_path, **hub_kwargs) -> Path:
@@ -32,16 +36,17 @@ def resolve_checkpoint_dir(name_or_path, **hub_kwargs) -> Path:
     if text.startswith((".", "/", "~")) or text.count("/") > 1 or path.exists():  # meant as a local path
         raise FileNotFoundError(f"checkpoint directory {text!r} does not exist: check the path")
     try:
-        return Path(snapshot_download(text, allow_patterns=["*.json", "*.safetensors", "*.md"], **hub_kwargs))
+        return Path(snapshot_download(text, allow_patterns=HUB_FILES, **hub_kwargs))
     except HFValidationError as e:
         raise FileNotFoundError(
             f"{text!r} is neither a local checkpoint directory nor a hub repo id of the form 'user/name'"
         ) from e
 
 
-def load_config(path: Path, warn_renames: bool = True) -> SimVLAConfig:
+def load_config(path: Path, warn_renames: bool = True, expected: str | None = None) -> SimVLAConfig:
     """Read config.json, refusing other policy types with a clear message before draccus sees it.
-    `warn_renames=False` for a file already parsed once (by LeRobot), so a renamed field warns once."""
+    `warn_renames=False` for a file already parsed once (by LeRobot), so a renamed field warns once.
+    `expected`: the one type accepted (a policy class's `name`); None takes either of CONFIG_CLASSES."""
     config_file = path / "config.json"
     if not config_file.is_file():
         raise FileNotFoundError(f"{config_file} not found: not a LeRobot policy checkpoint")
@@ -49,13 +54,14 @@ def load_config(path: Path, warn_renames: bool = True) -> SimVLAConfig:
         kind = json.loads(config_file.read_text()).get("type")
     except json.JSONDecodeError as e:
         raise ValueError(f"{config_file} is not valid JSON ({e}): truncated or edited; re-download it") from e
-    if kind != "simvla":
+    if kind not in CONFIG_CLASSES or kind != (expected or kind):
+        wanted = repr(expected) if expected else " or ".join(map(repr, CONFIG_CLASSES))
         raise ValueError(
-            f"{path} holds a policy of type {kind!r}, not 'simvla'; load it with that policy's class"
+            f"{path} holds a policy of type {kind!r}, not {wanted}; load it with that policy's class"
         )
     try:
         with renamed_fields_warn(warn_renames):
-            return SimVLAConfig.from_pretrained(path)
+            return CONFIG_CLASSES[kind].from_pretrained(path)
     except DecodingError as e:
         raise ValueError(
             f"{config_file} does not parse under this LeRobot ({lerobot.__version__}): "
@@ -63,6 +69,9 @@ def load_config(path: Path, warn_renames: bool = True) -> SimVLAConfig:
             "under a newer LeRobot can carry fields an older one lacks (LeRobot main's `rtc_config.mode`): "
             "load it with that LeRobot, or delete the field named above from the file"
         ) from e
+    except ParsingError as e:  # a value the config refuses: draccus keeps the reason in the cause alone
+        reason = e.__cause__ or e
+        raise ValueError(f"{config_file}: {reason} (the value is that file's: edit it there)") from e
 
 
 def load_weights(policy: torch.nn.Module, file: Path, strict: bool = True, adapt=None) -> None:
@@ -117,7 +126,7 @@ def add_simvla_card_section(card, config: SimVLAConfig, dataset_repo_id):
     if not Path(config.vlm_model_name).exists():
         card.data.base_model = config.vlm_model_name
     c, repo = config, config.repo_id or "<this repo>"
-    head = f"{c.conditioning}, hidden {c.head_hidden_size}, depth {c.head_depth}, heads {c.head_num_heads}"
+    head = "{}, hidden {}, depth {}, heads {}".format(c.conditioning, *c.head_dims)
     steps = f"{c.n_action_steps} actions executed per plan, {c.num_inference_steps} Euler steps"
     norm = {k: v.value for k, v in c.normalization_mapping.items()}
     card.text += f"""

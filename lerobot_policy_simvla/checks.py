@@ -2,7 +2,7 @@
 (docs/reliability.md lists them all, with their messages).
 
 Entry points:
-  check_config        every field, when a config is built
+  check_config        every field, by what it declares it accepts (config_fields.py), when a config is built
   check_features      the dataset's or env's features, when a policy is built
   check_batch         a batch's structure, once per layout; check_values, its values, every batch
   check_same_model    what a loaded checkpoint's config may not change
@@ -18,167 +18,65 @@ chunk, not once per check. An instruction is checked when it is first tokenised 
 """
 
 import logging
-import math
+from dataclasses import fields
 
 import torch
 from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature
-from lerobot.policies.rtc.configuration_rtc import RTCConfig
 from torch import Tensor
 
 logger = logging.getLogger(__name__)
 PIXEL_TOLERANCE = 1e-3  # resampling may overshoot [0, 1] by rounding; 0-255 pixels are far outside
-CONDITIONING_MODES = ("concat", "cross_attention", "adaln")  # T6 "Condition injection"
+
 
 # --- the config ------------------------------------------------------------------------------------------
-# Integer fields: (lowest value, what is accepted); in OPTIONAL, None is accepted too.
-INTS = {
-    "chunk_size": (1, "an int ≥ 1"),
-    "n_action_steps": (1, "an int ≥ 1 (and ≤ chunk_size)"),
-    "empty_cameras": (0, "an int ≥ 0"),
-    "task_segment": (-math.inf, "None or an int index into task.split('@')"),
-    "image_size": (1, "an int ≥ 1 (a multiple of the backbone's patch grid)"),
-    "authors_resize_via": (1, "None or an int ≥ 1 (the intermediate size, e.g. 224)"),
-    "tokenizer_max_length": (1, "an int ≥ 1"),
-    "head_hidden_size": (1, "an int ≥ 1, or None for the preset's"),
-    "head_depth": (1, "an int ≥ 1, or None for the preset's"),
-    "head_num_heads": (1, "an int ≥ 1, or None for the preset's"),
-    "head_max_len": (2, "an int > chunk_size"),
-    "num_inference_steps": (1, "an int ≥ 1"),
-    "noise_seed": (0, "None or an int ≥ 0"),
-    "action_target_offset": (0, "an int ≥ 0 (targets a[t + offset …]; negative would be the past)"),
-    "scheduler_warmup_steps": (0, "an int ≥ 0"),
-    "scheduler_decay_steps": (1, "an int ≥ 1"),
-    "vlm_freeze_steps": (0, "an int ≥ 0"),
-    "train_seed": (0, "None or an int ≥ 0"),
-}
-# Real fields: (lowest value, whether it is excluded, the bound it stays under, what is accepted).
-REALS = {
-    "normalization_eps": (0.0, True, math.inf, "a finite float > 0"),
-    "head_mlp_ratio": (0.0, True, math.inf, "a float > 0"),
-    "head_dropout": (0.0, False, 1.0, "a float in [0, 1)"),
-    "time_beta_alpha": (0.0, True, math.inf, "a float > 0 (flow time t ~ Beta(alpha, 1))"),
-    "time_min": (0.0, False, 1.0, "a float in [0, 1)"),
-    "optimizer_lr": (0.0, True, math.inf, "a float > 0"),
-    "vlm_lr_multiplier": (0.0, False, math.inf, "a float ≥ 0"),
-    "optimizer_eps": (0.0, True, math.inf, "a float > 0"),
-    "optimizer_weight_decay": (0.0, False, math.inf, "a float ≥ 0"),
-    "optimizer_grad_clip_norm": (0.0, True, math.inf, "a float > 0"),
-    "scheduler_decay_lr": (0.0, False, math.inf, "a float ≥ 0"),
-}
-CHOICES = {
-    "resize_interpolation": (("bilinear", "bicubic"), "'bilinear' or 'bicubic'"),
-    "conditioning": (CONDITIONING_MODES, f"one of {CONDITIONING_MODES}"),
-    "scheduler": (("none", "cosine"), "'none' or 'cosine'"),
-    "dtype": (
-        ("auto", "bfloat16", "float32"),
-        "'auto' (bf16 where the device computes it natively), 'bfloat16' or 'float32'",
-    ),
-}
-OPTIONAL = {"task_segment", "authors_resize_via", "noise_seed", "train_seed"}
+FLOAT16 = (
+    "dtype='float16' is not a policy precision: fp16 trains with a loss scaler, which only accelerate "
+    "provides. Keep --policy.dtype=auto and open accelerate's fp16 autocast, which the policy honours: "
+    "--accelerator.mixed_precision=fp16 on LeRobot main, `accelerate launch --mixed_precision fp16` on 0.6.1"
+)
 
 
-def is_int(v, lo) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool) and lo <= v
-
-
-def is_real(v, lo: float, lo_open: bool = False, hi: float = math.inf) -> bool:
-    """A finite real number ≥ lo (> lo if lo_open) and < hi."""
-    if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v):
-        return False
-    return (lo < v if lo_open else lo <= v) and v < hi
-
-
-def are_reals(v, n: int, lo: float, lo_open: bool = False, hi: float = math.inf) -> bool:
-    return isinstance(v, list | tuple) and len(v) == n and all(is_real(x, lo, lo_open, hi) for x in v)
-
-
-def check_one_of(name: str, value, choices) -> None:
-    if value not in choices:
-        raise ValueError(f"{name}={value!r} is invalid: expected one of {choices}")
+def broken_rule_between_fields(c) -> str | None:
+    """The first rule between fields that `c` breaks, as its message; None if it breaks none."""
+    hidden, _, heads = c.head_dims
+    lacks = sorted({"VISUAL", "STATE", "ACTION"} - set(c.normalization_mapping))
+    rules = {  # message: broken?
+        f"n_obs_steps={c.n_obs_steps} is invalid: SimVLA conditions on one observation o_t (§3.1), so it "
+        "must be 1": c.n_obs_steps != 1,
+        f"n_action_steps={c.n_action_steps} is invalid: at most chunk_size={c.chunk_size}": (
+            c.n_action_steps > c.chunk_size
+        ),
+        f"head_hidden_size={hidden} is invalid: not divisible by head_num_heads={heads}; set "
+        "--policy.head_hidden_size / --policy.head_num_heads so it is": hidden % heads != 0,
+        f"head_max_len={c.head_max_len} is invalid: the head's sequence holds chunk_size={c.chunk_size} "
+        "action tokens plus the VLM tokens, so it must exceed chunk_size": c.head_max_len <= c.chunk_size,
+        "prefix_cache=True is invalid here: it only applies to conditioning='concat'": (
+            c.prefix_cache and c.conditioning != "concat"
+        ),
+        f"normalization_mapping={c.normalization_mapping} is invalid: it lacks {lacks} (give every feature "
+        "type a mode; IDENTITY turns normalization off on purpose)": bool(lacks),
+        "cuda_graph and compile_model are alternatives: pick one (torch.compile with mode='reduce-overhead' "
+        "would capture CUDA graphs itself)": c.cuda_graph and c.compile_model,
+        "runtime='onnxruntime' runs the exported fp32 (or int8) graphs, so torch's fast paths do not apply: "
+        "leave --policy.compile_model, --policy.cuda_graph and --policy.inference_bf16 off": (
+            c.runtime == "onnxruntime" and (c.compile_model or c.cuda_graph or c.inference_bf16)
+        ),
+    }
+    return next((message for message, broken in rules.items() if broken), None)
 
 
 def check_config(c) -> None:
-    """Every field of a SimVLAConfig at construction, so a bad flag fails before any model is built: the
-    message names the field, the bad value and what is accepted."""
-
-    def invalid(name, expected):
-        return ValueError(f"{name}={getattr(c, name)!r} is invalid: expected {expected}")
-
-    for name, (lo, expected) in INTS.items():
-        value = getattr(c, name)
-        if not (value is None and name in OPTIONAL) and not is_int(value, lo):
-            raise invalid(name, expected)
-    for name, (lo, lo_open, hi, expected) in REALS.items():
-        if not is_real(getattr(c, name), lo, lo_open, hi):
-            raise invalid(name, expected)
+    """Every field of a SimVLAConfig at construction, by what its metadata accepts, then the rules between
+    fields: a bad flag fails before any model is built, naming the field, the value and what is accepted."""
     if c.dtype == "float16":
-        raise ValueError(
-            "dtype='float16' is not a policy precision: fp16 trains with a loss scaler, which only "
-            "accelerate provides. Keep --policy.dtype=auto and open accelerate's fp16 autocast, which the "
-            "policy honours: --accelerator.mixed_precision=fp16 on LeRobot main, `accelerate launch "
-            "--mixed_precision fp16` on LeRobot 0.6.1"
-        )
-    for name, (choices, expected) in CHOICES.items():
-        if getattr(c, name) not in choices:
-            raise invalid(name, expected)
-    keys = c.camera_keys
-    if keys is not None and not (
-        isinstance(keys, list | tuple) and keys and len(set(keys)) == len(keys)
-        and all(isinstance(k, str) and k for k in keys)
-    ):  # fmt: skip
-        raise invalid("camera_keys", "None or a non-empty list of distinct camera keys")
-    if not isinstance(c.state_key, str) or not c.state_key:
-        raise invalid("state_key", "a feature key, e.g. 'observation.state'")
-    layout = c.action_layout
-    if layout is not None and not all(
-        isinstance(kd, list | tuple) and len(kd) == 2 and isinstance(kd[0], str) and is_int(kd[1], 1)
-        for kd in layout
-    ):
-        raise invalid("action_layout", "None or [[key, dim ≥ 1], ...]")
-    if c.default_task is not None and not (isinstance(c.default_task, str) and c.default_task.strip()):
-        raise invalid("default_task", "None or a non-empty instruction")
-    if not isinstance(c.vlm_model_name, str) or not c.vlm_model_name:
-        raise invalid("vlm_model_name", "a hub id or a local directory")
-    if not are_reals(c.image_mean, 3, -math.inf):
-        raise invalid("image_mean", "3 finite floats")
-    if not are_reals(c.image_std, 3, 0.0, lo_open=True):
-        raise invalid("image_std", "3 finite floats > 0")
-    if not is_int(c.head_time_dim, 2) or c.head_time_dim % 2:
-        raise invalid("head_time_dim", "an even int ≥ 2 (cos and sin halves)")
-    if not are_reals(c.optimizer_betas, 2, 0.0, hi=1.0):
-        raise invalid("optimizer_betas", "two floats in [0, 1)")
-    if c.rtc_config is not None and not isinstance(c.rtc_config, RTCConfig):
-        raise invalid("rtc_config", "None or an RTCConfig")
-    if c.n_obs_steps != 1:
-        raise ValueError(
-            f"n_obs_steps={c.n_obs_steps} is invalid: SimVLA conditions on one observation "
-            "o_t (§3.1), so it must be 1"
-        )
-    if c.n_action_steps > c.chunk_size:
-        raise ValueError(f"n_action_steps={c.n_action_steps} is invalid: at most chunk_size={c.chunk_size}")
-    if c.head_hidden_size % c.head_num_heads:
-        raise ValueError(
-            f"head_hidden_size={c.head_hidden_size} is invalid: not divisible by head_num_heads="
-            f"{c.head_num_heads}; set --policy.head_hidden_size / --policy.head_num_heads so it is"
-        )
-    if c.head_max_len <= c.chunk_size:
-        raise ValueError(
-            f"head_max_len={c.head_max_len} is invalid: the head's sequence holds chunk_size="
-            f"{c.chunk_size} action tokens plus the VLM tokens, so it must exceed chunk_size"
-        )
-    if c.prefix_cache and c.conditioning != "concat":
-        raise ValueError("prefix_cache=True is invalid here: it only applies to conditioning='concat'")
-    missing = sorted({"VISUAL", "STATE", "ACTION"} - set(c.normalization_mapping))
-    if missing:
-        raise ValueError(
-            f"normalization_mapping={c.normalization_mapping} is invalid: it lacks {missing} "
-            "(give every feature type a mode; IDENTITY turns normalization off on purpose)"
-        )
-    if c.cuda_graph and c.compile_model:
-        raise ValueError(
-            "cuda_graph and compile_model are alternatives: pick one (torch.compile with "
-            "mode='reduce-overhead' would capture CUDA graphs itself)"
-        )
+        raise ValueError(FLOAT16)
+    for f in fields(c):
+        accepts = f.metadata.get("accepts")
+        if accepts is not None and not accepts(getattr(c, f.name)):
+            raise ValueError(f"{f.name}={getattr(c, f.name)!r} is invalid: expected {accepts.expected}")
+    broken = broken_rule_between_fields(c)
+    if broken:
+        raise ValueError(broken)
     check_rtc(c)
 
 
@@ -196,6 +94,12 @@ def check_rtc(c) -> None:
             "cuda_graph=True cannot run with Real-Time Chunking (the graphed Euler step has no RTC "
             "guidance, and it is unverified without a GPU): leave --policy.cuda_graph off, or use "
             "--inference.type=sync"
+        )
+    if c.runtime == "onnxruntime" and c.rtc_config is not None:
+        raise ValueError(
+            "runtime='onnxruntime' cannot run Real-Time Chunking: RTC's guidance differentiates through the "
+            "head (autograd), which the exported graphs do not have: use --inference.type=sync, or "
+            "--policy.runtime=torch"
         )
 
 

@@ -1,42 +1,62 @@
 """SimVLA configuration. Every paper knob is a field with the paper's default.
 
-Citations: §x = paper section, T6 = Table 6 (ablations, defaults row), T7 = Table 7 (simulation recipe),
-T8 = Table 8 (Galaxea recipe), "authors" = the authors' public code where the paper is silent
-(docs/paper_to_code.md lists each such fact). Fields marked FIX deliberately differ from the authors'
-code; the value that reproduces theirs is given.
+Each field declares, once, what it accepts and where its default comes from (config_fields.py: a `knob` is a
+paper knob with its source, a `setting` any other field with its reason). Sources: §x = paper section,
+T6 = Table 6 (ablations, defaults row), T7 = Table 7 (simulation recipe), T8 = Table 8 (Galaxea recipe),
+"authors" = the authors' public code where the paper is silent (docs/paper_to_code.md). FIX: deliberately
+differs from the authors' code; the value that reproduces theirs is given.
 """
 
-import contextlib
-import contextvars
 import logging
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass
 
 from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTrainedConfig
 from lerobot.optim import AdamWConfig, OptimizerConfig
 from lerobot.optim.schedulers import ConstantWithWarmupSchedulerConfig, CosineDecayWithWarmupSchedulerConfig
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
-from .checks import check_config, check_features, check_one_of
+from .checks import check_config, check_features
+from .compat import VLM_SUBDIR, ConfigSavesVLMFolder, OldFieldNames, move_renamed_fields
+from .config_fields import (
+    A_FLAG,
+    A_TEXT,
+    Accepts,
+    a_real,
+    an_int,
+    knob,
+    one_of,
+    optional_text,
+    reals,
+    setting,
+)
 
 HEAD_PRESETS = {"small": (768, 12, 12), "large": (1024, 24, 16)}  # (hidden, depth, heads), T6
-HEAD_FIELDS = ("head_hidden_size", "head_depth", "head_num_heads")  # what a preset fills in
 EMPTY_CAMERA_PREFIX = "observation.images.empty_camera_"  # SmolVLA's and pi0's empty-camera names
-VLM_SUBDIR = "vlm"  # VLM config + tokenizer inside every checkpoint: it rebuilds without the base VLM
-logger = logging.getLogger(__name__)
-_WARN_RENAMES = contextvars.ContextVar("simvla_warn_renames", default=True)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+__all__ = ["VLM_SUBDIR", "SimVLAConfig"]
+logger = logging.getLogger(__name__)
 
 
-@contextlib.contextmanager
-def renamed_fields_warn(warn: bool):
-    """Whether configs built inside warn of their renamed fields (off for a file read a second time)."""
-    token = _WARN_RENAMES.set(warn)
-    try:
-        yield
-    finally:
-        _WARN_RENAMES.reset(token)
+KEY_LIST = Accepts(
+    lambda v: v is None or (v and len(set(v)) == len(v) and all(isinstance(k, str) and k for k in v)),
+    "None or a non-empty list of distinct camera keys",
+)
+LAYOUT = Accepts(
+    lambda v: v is None or all(len(kd) == 2 and isinstance(kd[0], str) and an_int(1)(kd[1]) for kd in v),
+    "None or [[key, dim ≥ 1], ...]",
+)
+NAMES = Accepts(lambda v: v is None or all(isinstance(n, str) for n in v), "None or a list of names")
+MODES = Accepts(lambda v: isinstance(v, dict), "a {feature type: NormalizationMode} dict")
+RTC = Accepts(lambda v: v is None or isinstance(v, RTCConfig), "None or an RTCConfig")
+EVEN = Accepts(lambda v: an_int(2)(v) and v % 2 == 0, "an even int ≥ 2 (cos and sin halves)")
+PROBABILITY = a_real(lo_open=False, hi=1.0, expected="a float in [0, 1)")
+HEAD_OVERRIDE = an_int(1, "an int ≥ 1, or None for the head_size preset's", optional=True)
+NORMALIZATION = {
+    "VISUAL": NormalizationMode.IDENTITY,  # images use image_mean/std inside the policy
+    "STATE": NormalizationMode.MEAN_STD,
+    "ACTION": NormalizationMode.MEAN_STD,
+}
 
 
 @OptimizerConfig.register_subclass("simvla_adamw_fused")
@@ -50,155 +70,187 @@ class FusedAdamWConfig(AdamWConfig):
 
 @PreTrainedConfig.register_subclass("simvla")
 @dataclass
-class SimVLAConfig(PreTrainedConfig):
-    # --- observation / action layout (one observation o_t: LeRobot's n_obs_steps = 1, §3.1) -----------
-    chunk_size: int = 10  # action chunk horizon H (T6 default, T7 LIBERO)
-    n_action_steps: int = 5  # executed before re-planning (authors: LIBERO receding horizon, §3.3)
-    # Cameras in the order the VLM sees them; None = every VISUAL input feature in input order.
-    camera_keys: list[str] | None = None
-    # Cameras that may be missing (SmolVLA/pi0/X-VLA's field): adds N empty cameras
-    # observation.images.empty_camera_{i}, and lets up to N cameras be missing from an observation. An
-    # empty view keeps its slot and is masked out of the VLM and the head: it never changes the actions.
-    empty_cameras: int = 0
-    state_key: str = "observation.state"  # proprio s_t; multi-key robots: merge with simvla-merge-keys
-    # [[key, dim], ...] of a merged action (simvla-merge-keys); read from the dataset when training on one.
-    action_layout: list[tuple[str, int]] | None = None
-    # The dataset's names of the action's dims, filled in by LeRobot's make_policy: lerobot-rollout (main)
-    # maps the predicted vector onto the robot's action keys in this order.
-    action_feature_names: list[str] | None = None
-    # Galaxea-style "中文@English" tasks: keep segment [task_segment] of task.split("@"); None = whole text.
-    task_segment: int | None = None
-    default_task: str | None = None  # instruction for envs that give none (e.g. PushT); None: an error
-    normalization_mapping: dict[str, NormalizationMode] = field(
-        default_factory=lambda: {
-            "VISUAL": NormalizationMode.IDENTITY,  # images use image_mean/std inside the policy
-            "STATE": NormalizationMode.MEAN_STD,  # T6: normalization on (QUANTILES selectable; IDENTITY: off)
-            "ACTION": NormalizationMode.MEAN_STD,
-        }
+class SimVLAConfig(ConfigSavesVLMFolder, PreTrainedConfig, OldFieldNames):
+    # --- paper knobs: observation and action (one observation o_t: LeRobot's n_obs_steps = 1, §3.1) ------
+    chunk_size: int = knob(10, an_int(1), "T6 default, T7 LIBERO: the action chunk horizon H")
+    n_action_steps: int = knob(
+        5, an_int(1, "an int ≥ 1 (and ≤ chunk_size)"), "§3.3, authors' LIBERO: executed before re-planning"
     )
-    normalization_eps: float = 1e-8  # added to std (LeRobot's); authors use 1e-6
-
-    # --- VLM encoder E_φ (§3.1) --------------------------------------------------------------------
-    vlm_model_name: str = "HuggingFaceTB/SmolVLM-500M-Instruct"  # hub id or local dir (T6 default backbone)
-    load_vlm_weights: bool = True  # False: random init from the VLM's config (tests, offline)
-    freeze_vlm: bool = False  # §3.1: the VLM is fine-tuned, not frozen, by default
-    image_size: int = 384  # authors (36 tokens/view); must be a multiple of the backbone's patch grid
-    image_mean: tuple[float, float, float] = IMAGENET_MEAN  # authors: ImageNet stats, not SigLIP's 0.5
-    image_std: tuple[float, float, float] = IMAGENET_STD
-    resize_interpolation: str = (
-        "bilinear"  # FIX: one mode for train and eval (upstream: bicubic train, bilinear serve)
+    normalization_mapping: dict[str, NormalizationMode] = knob(
+        NORMALIZATION, MODES, "T6: state and action normalization on (QUANTILES selectable; IDENTITY: off)"
     )
-    # The authors' LIBERO serving resizes twice, 256 → 224 (client) → image_size (server), PIL bilinear on
-    # uint8 each time; simvla-convert sets 224 so a converted checkpoint sees their pixels. None: one resize.
-    authors_resize_via: int | None = None
-    tokenizer_max_length: int = 50  # authors: instructions padded/truncated to 50 tokens
-    mask_padding: bool = (
-        True  # FIX: mask text pads in the VLM and padded context in the head (upstream: False)
+    normalization_eps: float = knob(
+        1e-8, a_real(expected="a finite float > 0"), "LeRobot's, added to std (authors: 1e-6, as converted)"
+    )
+    # --- paper knobs: the VLM encoder E_φ (§3.1) -----------------------------------------------------------
+    vlm_model_name: str = knob(
+        "HuggingFaceTB/SmolVLM-500M-Instruct", Accepts(A_TEXT.test, "a hub id or a local directory"), "T6"
+    )
+    freeze_vlm: bool = knob(False, A_FLAG, "§3.1: the VLM is fine-tuned, not frozen")
+    image_size: int = knob(
+        384, an_int(1, "an int ≥ 1 (a multiple of the backbone's patch grid)"), "authors: 36 tokens per view"
+    )
+    image_mean: tuple[float, float, float] = knob(
+        IMAGENET_MEAN, reals(3, -float("inf"), expected="3 finite floats"), "authors: ImageNet's, not 0.5"
+    )
+    image_std: tuple[float, float, float] = knob(
+        IMAGENET_STD, reals(3, 0.0, lo_open=True, expected="3 finite floats > 0"), "authors: ImageNet's"
+    )
+    resize_interpolation: str = knob(
+        "bilinear", one_of("bilinear", "bicubic"), "FIX: one mode (authors: bicubic train, bilinear serve)"
+    )
+    authors_resize_via: int | None = knob(
+        None,
+        an_int(1, "None or an int ≥ 1 (the intermediate size, e.g. 224)", optional=True),
+        "FIX: one resize; simvla-convert sets the authors' 224 (their LIBERO serving, 256 → 224 → S)",
+    )
+    tokenizer_max_length: int = knob(50, an_int(1), "authors: instructions padded/truncated to 50 tokens")
+    # held whatever the checkpoint's vlm/tokenizer_config.json says: the other side moves every text token
+    tokenizer_padding_side: str = knob("right", one_of("right", "left"), "authors: right-padded to 50")
+    mask_padding: bool = knob(True, A_FLAG, "FIX: text pads and padded context masked (authors: attended)")
+    # --- paper knobs: the action head (§3.2) ---------------------------------------------------------------
+    head_size: str = knob(
+        "large", one_of(*HEAD_PRESETS), "§4.1, T6: large (1024, 24, 16); small (768, 12, 12)"
+    )
+    head_mlp_ratio: float = knob(4.0, a_real(), "authors")
+    head_dropout: float = knob(0.1, a_real(lo_open=False, hi=1.0, expected="a float in [0, 1)"), "authors")
+    head_time_dim: int = knob(32, EVEN, "authors: a 32-d sinusoid of the flow time")
+    head_max_len: int = knob(512, an_int(2, "an int > chunk_size"), "authors: learned positions [1, 512, D]")
+    conditioning: str = knob("concat", one_of("concat", "cross_attention", "adaln"), "T6, §3.2")
+    # --- paper knobs: flow matching (§3.1) -----------------------------------------------------------------
+    num_inference_steps: int = knob(10, an_int(1), "authors; §3.1: a small number of Euler steps")
+    time_beta_alpha: float = knob(
+        1.5, a_real(expected="a float > 0 (flow time t ~ Beta(alpha, 1))"), "authors (π0): t ~ Beta(1.5, 1)"
+    )
+    time_min: float = knob(0.001, a_real(lo_open=False, hi=1.0, expected="a float in [0, 1)"), "authors")
+    action_target_offset: int = knob(
+        0,
+        an_int(0, "an int ≥ 0 (targets a[t + offset …]; negative would be the past)"),
+        "FIX: targets a[t..t+H-1]; the authors use 1 (a[t+1..t+H])",
+    )
+    # --- paper knobs: the recipe (T6 defaults, T7) ----------------------------------------------------------
+    optimizer_lr: float = knob(2e-4, a_real(), "T6, T7")
+    vlm_lr_multiplier: float = knob(0.1, a_real(lo_open=False), "T6: 0.1 × lr (1.0 collapses LIBERO to 44 %)")
+    optimizer_betas: tuple[float, float] = knob(
+        (0.9, 0.95), reals(2, 0.0, hi=1.0, expected="two floats in [0, 1)"), "T7"
+    )
+    optimizer_eps: float = knob(1e-8, a_real(), "authors")
+    optimizer_weight_decay: float = knob(0.0, a_real(lo_open=False), "T7")
+    optimizer_grad_clip_norm: float = knob(1.0, a_real(), "authors")
+    scheduler: str = knob("none", one_of("none", "cosine"), "T6: no scheduler (cosine selectable)")
+    scheduler_warmup_steps: int = knob(0, an_int(0), "T6: no warm-up (1000 for Galaxea, T8)")
+    scheduler_decay_steps: int = knob(150_000, an_int(1), "T7's training steps (the cosine ablation only)")
+    scheduler_decay_lr: float = knob(0.0, a_real(lo_open=False), "the cosine ablation decays to 0")
+    vlm_freeze_steps: int = knob(
+        0, an_int(0), "T7: no warm-up (the authors' code can train only the action encoder/decoder first)"
+    )
+    dtype: str = knob(
+        "auto",
+        Accepts(
+            one_of("auto", "bfloat16", "float32").test,
+            "'auto' (bf16 where the device computes it natively), 'bfloat16' or 'float32'",
+        ),
+        "T7's bf16, where the device computes it natively, fp32 elsewhere (precision.py)",
     )
 
-    # --- action head (§3.2) --------------------------------------------------------------------------
-    head_size: str = "large"  # §4.1 "small vs. large"; T6 default: large (1024, 24, 16); small (768, 12, 12)
-    # The head's width / depth / attention heads: None = the preset's value (filled in at construction).
-    head_hidden_size: int | None = None
-    head_depth: int | None = None
-    head_num_heads: int | None = None
-    head_mlp_ratio: float = 4.0  # authors
-    head_dropout: float = 0.1  # authors (attention and MLP)
-    head_time_dim: int = 32  # authors: 32-d sinusoid
-    head_max_len: int = 512  # authors: learned position embedding [1, 512, hidden]
-    conditioning: str = "concat"  # T6: concat (default) | cross_attention | adaln
-    # The prefix cache: context tokens do not attend to action tokens, so their per-layer keys and values are
-    # computed once per chunk (~6x fewer head FLOPs). Changes the model: not the paper's (§3.2), so off.
-    prefix_cache: bool = False
-
-    # --- flow matching (§3.1) ------------------------------------------------------------------------
-    num_inference_steps: int = 10  # Euler steps (authors; §3.1 "a small number")
-    time_beta_alpha: float = 1.5  # t ~ Beta(1.5, 1)·0.999 + 0.001 (authors, the π0 sampler)
-    time_min: float = 0.001
-    noise_seed: int | None = None  # seed the inference noise per episode; None = global torch RNG
-    action_target_offset: int = 0  # FIX: targets a[t..t+H-1]; upstream uses 1 (a[t+1..t+H])
-
-    # --- recipe (T6 defaults, T7) ----------------------------------------------------------------------
-    optimizer_lr: float = 2e-4  # T6/T7
-    vlm_lr_multiplier: float = 0.1  # T6: the VLM trains at 0.1 × lr (1.0 collapses LIBERO to 44 %)
-    optimizer_betas: tuple[float, float] = (0.9, 0.95)  # T7
-    optimizer_eps: float = 1e-8  # authors
-    optimizer_weight_decay: float = 0.0  # T7
-    optimizer_grad_clip_norm: float = 1.0  # authors
-    scheduler: str = "none"  # T6: none (cosine selectable)
-    scheduler_warmup_steps: int = 0  # T6: 0 (1000 for Galaxea, T8)
-    scheduler_decay_steps: int = 150_000  # cosine only: T7 training steps
-    scheduler_decay_lr: float = 0.0  # cosine only: final lr
-    vlm_freeze_steps: int = 0  # authors train only the action encoder/decoder for their first 1000 steps
-    train_seed: int | None = 0  # training noise/dropout seeded per step, so --resume continues exactly
-    # T7: bf16 mixed precision in training (autocast in the policy's forward). "auto": bf16 where the device
-    # computes it natively, fp32 elsewhere (precision.py; it reads the hardware, unlike EO1's "auto").
-    dtype: str = "auto"
-
-    # --- speed / memory (same math) ------------------------------------------------------------------
-    # bf16 inference where the device computes bf16 natively (elsewhere the weights stay fp32, logged): the
-    # weights are cast once, when the policy is built or loaded; it then neither trains nor saves (the fp32
-    # weights are gone). Matmul inputs (noise, state, time embedding) run under autocast.
-    inference_bf16: bool = False
-    compile_model: bool = False  # torch.compile views → actions in one graph (rollout --use_torch_compile)
-    cuda_graph: bool = False  # CUDA only: each Euler step replays the head's velocity from a CUDA graph
-    gradient_checkpointing: bool = False  # recompute VLM and head activations in backward: less memory
-    optimizer_fused: bool = False  # torch's fused AdamW kernel: same update, ~3x faster optimizer step
-
-    # --- deployment ----------------------------------------------------------------------------------
-    rtc_config: RTCConfig | None = None  # Real-Time Chunking; set by lerobot-rollout --inference.type=rtc
-
-    # --- renamed fields: LeRobot parses every config.json with draccus, before any plugin code runs, and
-    # draccus refuses unknown fields, so an old name stays a field for the checkpoints that hold it; its value
-    # moves to the new field when the config is built ---------------------------------------------------
-    context_attends_actions: bool | None = None  # now prefix_cache (= not context_attends_actions)
-
-    # (VLM config, tokenizer) of the policy built from this config, set by SimVLAPolicy; not a field. Saved as
-    # vlm/ beside config.json by every save of the config (LeRobot main's DCP-only and PEFT checkpoints too).
-    vlm_config_and_tokenizer = None
-
-    def _save_pretrained(self, save_directory) -> None:
-        super()._save_pretrained(save_directory)
-        if self.vlm_config_and_tokenizer is not None:
-            vlm_config, tokenizer = self.vlm_config_and_tokenizer
-            vlm_dir = Path(save_directory) / VLM_SUBDIR
-            vlm_config.save_pretrained(vlm_dir)
-            tokenizer.save_pretrained(vlm_dir, legacy_format=False)
+    # --- not paper knobs: which data the policy reads ------------------------------------------------------
+    camera_keys: list[str] | None = setting(
+        None, KEY_LIST, "the cameras the VLM sees, in order; None: every camera input feature, in input order"
+    )
+    empty_cameras: int = setting(
+        0, an_int(0), "SmolVLA's and pi0's: up to N cameras may be missing; an empty view is masked out"
+    )
+    state_key: str = setting(
+        "observation.state",
+        Accepts(A_TEXT.test, "a feature key, e.g. 'observation.state'"),
+        "the proprio s_t; a multi-key robot merges its keys first (simvla-merge-keys)",
+    )
+    action_layout: list[tuple[str, int]] | None = setting(
+        None, LAYOUT, "a merged action's [[key, dim], ...] (simvla-merge-keys), read from the dataset"
+    )
+    action_feature_names: list[str] | None = setting(
+        None, NAMES, "filled by LeRobot's make_policy: lerobot-rollout maps the action onto the robot's keys"
+    )
+    task_segment: int | None = setting(
+        None,
+        an_int(float("-inf"), "None or an int index into task.split('@')", optional=True),
+        "Galaxea's '中文@English' tasks: keep segment [task_segment]; None: the whole text",
+    )
+    default_task: str | None = setting(
+        None, optional_text("None or a non-empty instruction"), "for envs that give none (PushT); None: error"
+    )
+    language_dropout: float = setting(
+        0.0,
+        PROBABILITY,
+        "in training, an instruction becomes the empty one (null conditioning) with this probability, as in "
+        "SimVLA 2.0's Bridge recipe (configuration_simvla2.py)",
+    )
+    # --- not paper knobs: the head's size, weights, seeds -------------------------------------------------
+    head_hidden_size: int | None = setting(None, HEAD_OVERRIDE, "overrides head_size's width; None: its")
+    head_depth: int | None = setting(None, HEAD_OVERRIDE, "overrides head_size's depth; None: its")
+    head_num_heads: int | None = setting(None, HEAD_OVERRIDE, "overrides head_size's heads; None: its")
+    load_vlm_weights: bool = setting(
+        True, A_FLAG, "False: the VLM's architecture, random init (tests, offline)"
+    )
+    noise_seed: int | None = setting(
+        None, an_int(0, optional=True), "the same inference noise each episode; None: the global torch RNG"
+    )
+    train_seed: int | None = setting(
+        None,
+        an_int(0, optional=True),
+        "training noise/dropout seeded per pass, so --resume is exact; None: the run's --seed, read when "
+        "the policy is built (a fine-tune is a new run: its own --seed); an int: that seed, whatever --seed",
+    )
+    # --- not paper knobs: speed and memory (off: the plain path the paper's numbers come from) -------------
+    prefix_cache: bool = setting(
+        False,
+        A_FLAG,
+        "changes the model (the context never sees the actions): ~6x fewer head FLOPs, not §3.2",
+    )
+    inference_bf16: bool = setting(
+        False, A_FLAG, "bf16 weights at inference where bf16 is native (precision.py); it then cannot train"
+    )
+    compile_model: bool = setting(
+        False, A_FLAG, "torch.compile views → actions (rollout --use_torch_compile)"
+    )
+    cuda_graph: bool = setting(False, A_FLAG, "CUDA only: each Euler step replays the velocity's CUDA graph")
+    runtime: str = setting(
+        "torch",
+        one_of("torch", "onnxruntime"),
+        "onnxruntime: predict_action_chunk runs the checkpoint's ONNX graphs (simvla-export; onnx extra)",
+    )
+    gradient_checkpointing: bool = setting(False, A_FLAG, "recompute VLM and head activations: less memory")
+    optimizer_fused: bool = setting(False, A_FLAG, "torch's fused AdamW kernel: the same update, faster")
+    rtc_config: RTCConfig | None = setting(
+        None, RTC, "Real-Time Chunking: lerobot-rollout --inference.type=rtc"
+    )
 
     def __post_init__(self):
         super().__post_init__()
         try:
-            self._move_renamed_fields()
-            self._fill_head_from_preset()
+            move_renamed_fields(self)
             check_config(self)
         except ValueError as e:
             # lerobot-train's parser replaces this message with "Couldn't instantiate class SimVLAConfig"
             logger.error("invalid SimVLA config: %s", e)
             raise
 
-    def _move_renamed_fields(self) -> None:
-        if self.context_attends_actions is None:
-            return
-        prefix_cache = not self.context_attends_actions
-        if self.prefix_cache and not prefix_cache:
-            raise ValueError(
-                "context_attends_actions=True (its old name: a config saved before the rename) and "
-                "prefix_cache=True disagree: keep only prefix_cache"
-            )
-        if _WARN_RENAMES.get():
-            logger.warning(
-                "context_attends_actions is now prefix_cache: read context_attends_actions=%s as "
-                "prefix_cache=%s (saving the checkpoint again writes the new name)",
-                self.context_attends_actions,
-                prefix_cache,
-            )
-        self.prefix_cache, self.context_attends_actions = prefix_cache, None
+    @property
+    def head_dims(self) -> tuple[int, int, int]:
+        """(hidden, depth, heads) of the head: head_size's preset, where no override is given."""
+        preset = HEAD_PRESETS[self.head_size]
+        overrides = (self.head_hidden_size, self.head_depth, self.head_num_heads)
+        return tuple(p if o is None else o for p, o in zip(preset, overrides, strict=True))
 
-    def _fill_head_from_preset(self) -> None:
-        check_one_of("head_size", self.head_size, list(HEAD_PRESETS))
-        for name, value in zip(HEAD_FIELDS, HEAD_PRESETS[self.head_size], strict=True):
-            if getattr(self, name) is None:
-                setattr(self, name, value)
+    @property
+    def tokenizer_source(self) -> str:
+        """Where the instruction's tokenizer comes from: the VLM's own (SimVLA 2.0 names one apart)."""
+        return self.vlm_model_name
+
+    @property
+    def lr_multipliers(self) -> dict[str, float]:
+        """{parameter-name prefix: LR multiplier}: the optimizer groups (the policy's get_optim_params)."""
+        return {"model.vlm.": self.vlm_lr_multiplier}
 
     @property
     def rtc_enabled(self) -> bool:

@@ -16,14 +16,14 @@ policy takes the new robot's state, cameras and action layout. The rule for the 
 A resumed run (`--resume=true`) never adapts: a checkpoint must then fit its dataset exactly.
 """
 
-import json
 import logging
 
 import torch
-from lerobot.configs import FeatureType, parser
+from lerobot.configs import FeatureType
 from lerobot.utils.feature_utils import dataset_to_policy_features
 from torch import Tensor
 
+from .compat import cli_rename_map, is_resume
 from .configuration_simvla import SimVLAConfig
 
 logger = logging.getLogger(__name__)
@@ -31,15 +31,14 @@ HEAD = "model.head."
 
 
 def is_fine_tune(dataset_meta) -> bool:
-    """A training dataset is given and the run is not a resume. LeRobot passes the policy neither --resume
-    nor --rename_map: both are read from the command line, as LeRobot itself reads --policy.path."""
-    return dataset_meta is not None and str(parser.parse_arg("resume")).lower() not in ("true", "1", "yes")
+    """A training dataset is given and the run is not a resume (compat.is_resume)."""
+    return dataset_meta is not None and not is_resume()
 
 
 def follow_the_dataset(config: SimVLAConfig, saved: SimVLAConfig, dataset_meta) -> str | None:
     """Give `config` the dataset's input features (after --rename_map), as a new policy would get them.
     Returns a description of what changed against the checkpoint `saved`, or None for the same layout."""
-    rename = json.loads(parser.parse_arg("rename_map") or "{}")
+    rename = cli_rename_map()
     features = dataset_to_policy_features(dataset_meta.features)
     config.input_features = {
         rename.get(k, k): ft for k, ft in features.items() if ft.type is not FeatureType.ACTION

@@ -13,7 +13,7 @@ inputs (`prepare_inputs`), the receding-horizon action queue, optimizer groups, 
 import copy
 import logging
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -43,10 +43,11 @@ from .checks import (
     check_values,
     instruction_text,
 )
-from .compat import install_lerobot_patches, save_base_policy
+from .compat import RolloutCompileGuard, class_with_wrap_units, install_lerobot_patches, save_base_policy
 from .configuration_simvla import SimVLAConfig
 from .cuda_graph import CUDAGraphed
 from .embodiment import plan_fine_tune
+from .onnx_runtime import OnnxChunk, runtime_not_loaded
 from .precision import inference_weights_bf16, probe_hardware
 from .processor_simvla import check_saved_processors
 from .training_schedule import TrainingSchedule
@@ -63,7 +64,8 @@ from .vlm import (
 logger = logging.getLogger(__name__)
 # LoRA defaults (lerobot-train --peft.method_type=LORA): adapters on every attention projection of the VLM's
 # language/fusion model (its vision tower stays frozen) and of the action head; the modules that map to and
-# from a robot's action/state space and the VLM→head projection train fully, as a new embodiment needs.
+# from a robot's action/state space and the VLM→head projection train fully, as a new embodiment needs, and
+# so do the backbone's modules with no pretrained value (VLMBackbone.fully_trained: SigLIP's text embedding).
 PEFT_TARGET_MODULES = (
     r"model\.vlm\.(?!.*vision).*\.self_attn\.(q|k|v|o|out)_proj"
     r"|model\.head\.blocks\.\d+\.(attn|cross_attn)\.(qkv|q|kv|proj)"
@@ -78,9 +80,9 @@ def head_from_config(config: SimVLAConfig, context_dim: int) -> ActionHead:
         state_dim=config.state_dim,
         context_dim=context_dim,
         chunk_size=config.chunk_size,
-        hidden_size=config.head_hidden_size,
-        depth=config.head_depth,
-        num_heads=config.head_num_heads,
+        hidden_size=config.head_dims[0],
+        depth=config.head_dims[1],
+        num_heads=config.head_dims[2],
         mlp_ratio=config.head_mlp_ratio,
         dropout=config.head_dropout,
         time_dim=config.head_time_dim,
@@ -147,11 +149,13 @@ class SimVLA(nn.Module):
     def observe(self, inputs: ModelInputs) -> ObservationContext:
         """Once per chunk: the views resized and normalised, Z_t from the VLM, then the head's context. The
         VLM keeps activations for backward only if some VLM weight trains."""
-        c = self.constants
-        images = views_to_pixels(inputs.views, self.config, c.image_mean, c.image_std)  # (B, V, 3, S, S)
+        c, views = self.constants, inputs.views
+        shown = tuple(i for i, view in enumerate(views) if view is not None)  # empty slots: no vision tower
+        images = views_to_pixels([views[i] for i in shown], self.config, c.image_mean, c.image_std)
+        slots = None if len(shown) == len(views) else shown
         vlm_trains = torch.is_grad_enabled() and any(p.requires_grad for p in self.vlm.parameters())
         with torch.set_grad_enabled(vlm_trains):
-            z, token_mask = self.vlm(images, inputs.image_mask, inputs.input_ids, inputs.text_mask)
+            z, token_mask = self.vlm(images, inputs.image_mask, inputs.input_ids, inputs.text_mask, slots)
         return self.head.observe(z, token_mask, inputs.state)  # z (B, N, D_vlm) → head context
 
     def loss(
@@ -169,18 +173,21 @@ class SimVLA(nn.Module):
         v = self.head.velocity(ctx, fm.interpolate(actions, noise, t), t)
         return fm.masked_mse(v, fm.target_velocity(actions, noise), is_pad, reduction)
 
-    def sample_actions(self, inputs: ModelInputs, noise: Tensor, **rtc) -> Tensor:
+    def sample_actions(self, inputs: ModelInputs, noise: Tensor, observe=None, velocity=None, **rtc):
         """Observe once, then Euler steps x ← x + dt·v(x, t) from noise (B, H, d_a) at t = 1 to normalised
         actions at t = 0, dt = −1/steps. The times are a device constant: no step copies one from the host.
+        `observe`, `velocity`: the model's own, or under runtime='onnxruntime' the exported graphs'
+        (onnx_runtime.OnnxChunk), which so run in this same loop.
         `rtc`: LeRobot's Real-Time Chunking arguments; with an RTC processor, LeRobot's euler_integrate runs
         the steps (its guidance toward the previous chunk's leftover assumes the same flow convention)."""
-        ctx = self.observe(inputs)
+        velocity = velocity or self.step_velocity
+        ctx = (observe or self.observe)(inputs)
         if rtc:
-            velocity = lambda x, t: self.step_velocity(ctx, x, t)  # noqa: E731
-            return euler_integrate(velocity, noise, self.config.num_inference_steps, **rtc)
+            step = lambda x, t: velocity(ctx, x, t)  # noqa: E731
+            return euler_integrate(step, noise, self.config.num_inference_steps, **rtc)
         x, dt = noise, -1.0 / self.config.num_inference_steps
         for t in self.constants.euler_times:
-            x = x + dt * self.step_velocity(ctx, x, t.expand(x.shape[0]))
+            x = x + dt * velocity(ctx, x, t.expand(x.shape[0]))
         return x
 
 
@@ -193,7 +200,7 @@ def fsdp_wrap_units(model: SimVLA) -> list[str]:
     )
 
 
-class SimVLAPolicy(PreTrainedPolicy):
+class SimVLAPolicy(RolloutCompileGuard, PreTrainedPolicy):
     config_class = SimVLAConfig
     name = "simvla"
 
@@ -202,18 +209,22 @@ class SimVLAPolicy(PreTrainedPolicy):
         the checkpoint, so nothing is downloaded. Without it, `config.vlm_model_name` is loaded.
         `dataset_meta` (passed by lerobot-train): a merged dataset's key layout is recorded in the config."""
         super().__init__(config)
-        install_lerobot_patches()  # LeRobot main's model card gets SimVLA's section (compat.py)
+        # LeRobot main's model card gets SimVLA's section; this policy's training data is read by column
+        install_lerobot_patches(dataset_meta, add_simvla_card_section)
         if dataset_meta is not None and config.action_layout is None:
             # None unless the dataset was merged by simvla-merge-keys
             layouts = read_layouts(dataset_meta.features) or {}
             config.action_layout = [list(kd) for kd in layouts["action"]] if "action" in layouts else None
         config.validate_features()
         vlm_dir = vlm_dir or checkpoint_vlm_dir(config)
-        source = vlm_dir or config.vlm_model_name
-        vlm, self.vlm_config = load_backbone(source, load_weights=config.load_vlm_weights and vlm_dir is None)
+        # a checkpoint's vlm/ holds both; else the config names them (one source for a VLM: its own tokenizer)
+        tokenizer = load_tokenizer(vlm_dir or config.tokenizer_source, config.tokenizer_padding_side)
+        vlm, self.vlm_config = load_backbone(
+            vlm_dir or config.vlm_model_name, config.load_vlm_weights and vlm_dir is None, tokenizer
+        )
         vlm.check_image_size(config.image_size)
         self.instruction_tokens = InstructionTokens(
-            load_tokenizer(source),
+            tokenizer,
             config.tokenizer_max_length,
             lambda tasks, n: [instruction_text(config, task) for task in check_tasks(config, tasks, n)],
         )
@@ -223,8 +234,7 @@ class SimVLAPolicy(PreTrainedPolicy):
         # Read once: the config's derived values do not change after the policy is built.
         self.view_keys, self.chunk_shape = config.view_keys, (config.chunk_size, config.action_dim)
         self._checked_layout = None  # the last batch layout check_batch passed
-        # LeRobot main's FSDP2 reads the wrap units from the class; they depend on the backbone built here.
-        type(self)._fsdp_wrap_modules = fsdp_wrap_units(self.model)
+        class_with_wrap_units(self, fsdp_wrap_units(self.model))  # FSDP2's, read from the class (compat.py)
         # Training forward passes so far, saved with the weights: it drives the training schedule (the freeze
         # window, the per-step seed), so a resumed run continues the same trajectory.
         self.register_buffer("training_forward_passes", torch.zeros((), dtype=torch.long))
@@ -246,21 +256,10 @@ class SimVLAPolicy(PreTrainedPolicy):
         if config.compile_model:
             options = {"freezing": self.inference_only}
             self.sample_actions = torch.compile(self.sample_actions, dynamic=False, options=options)
+        if config.runtime == "onnxruntime":  # from_pretrained puts the checkpoint's exported graphs here
+            self.sample_actions = runtime_not_loaded
         self.init_rtc_processor()
         self.reset()
-
-    def __setattr__(self, name, value):
-        """lerobot-rollout --use_torch_compile sets compile_model, then also wraps predict_action_chunk in
-        torch.compile, which would trace the tokenizer and the input checks too: with compile_model on, that
-        second wrapper is declined (the compiled tensors-to-actions function is already in place)."""
-        if (
-            name == "predict_action_chunk"
-            and self.config.compile_model
-            and getattr(value, "_torchdynamo_orig_callable", None) == self.predict_action_chunk
-        ):
-            logger.info("predict_action_chunk stays eager: compile_model already compiles views → actions")
-            return
-        super().__setattr__(name, value)
 
     # --- LeRobot API ---------------------------------------------------------------------------------
     def reset(self):
@@ -277,14 +276,18 @@ class SimVLAPolicy(PreTrainedPolicy):
         self.rtc_processor = RTCProcessor(self.config.rtc_config) if self.config.rtc_config else None
 
     def get_optim_params(self) -> list[dict]:
-        """Two groups: the VLM at lr × vlm_lr_multiplier (T6), everything else at lr."""
-        vlm = [p for p in self.model.vlm.parameters() if p.requires_grad]
-        rest = [p for n, p in self.named_parameters() if not n.startswith("model.vlm.") and p.requires_grad]
-        groups = [{"params": rest}]
+        """Everything at lr, except each prefix of `config.lr_multipliers` (the first that matches) at
+        lr × its multiplier: SimVLA's VLM at vlm_lr_multiplier (T6); SimVLA 2.0's vision tower and text
+        embedding at theirs."""
+        multipliers = self.config.lr_multipliers  # {parameter-name prefix: multiplier}
+        groups = {prefix: [] for prefix in [*multipliers, ""]}
+        for name, p in self.named_parameters():
+            if p.requires_grad:
+                groups[next(prefix for prefix in groups if name.startswith(prefix))].append(p)
         self.schedule.optimizer_has_vlm_group = True
-        if vlm:
-            groups.append({"params": vlm, "lr": self.config.optimizer_lr * self.config.vlm_lr_multiplier})
-        return groups
+        lr = self.config.optimizer_lr
+        rest = [{"params": groups.pop("")}]
+        return rest + [{"params": ps, "lr": lr * multipliers[k]} for k, ps in groups.items() if ps]
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         """Flow-matching loss; in training, one step of the training schedule (precision, freeze window,
@@ -293,8 +296,22 @@ class SimVLAPolicy(PreTrainedPolicy):
         inputs = self.prepare_inputs(batch, targets=True)
         device = inputs.state.device
         with self.schedule.step(device) if self.training else self.schedule.precision.autocast(device):
+            inputs = self.drop_instructions(inputs) if self.training else inputs
             loss = self.model.loss(inputs, inputs.actions, inputs.action_is_pad, reduction)
         return loss, {}
+
+    def drop_instructions(self, inputs: ModelInputs) -> ModelInputs:
+        """Language dropout (`language_dropout`, SimVLA 2.0's Bridge recipe): each sample's instruction
+        becomes the empty one, the null conditioning, with that probability. Drawn from the training pass's
+        seeded RNG (training_schedule.py), so a resumed run drops the same samples; at 0 nothing is drawn."""
+        p, ids, mask = self.config.language_dropout, inputs.input_ids, inputs.text_mask
+        if p == 0:
+            return inputs
+        empty = self.instruction_tokens.encode("")  # [CLS] [SEP] and pads, with BERT's tokenizer
+        empty_ids, empty_mask = (torch.tensor(x, device=ids.device) for x in empty)
+        drop = (torch.rand(ids.shape[0], device=ids.device) < p)[:, None]  # (B, 1)
+        text_mask = None if mask is None else torch.where(drop, empty_mask.bool(), mask)
+        return replace(inputs, input_ids=torch.where(drop, empty_ids, ids), text_mask=text_mask)
 
     def predict_action_chunk(
         self,
@@ -393,13 +410,16 @@ class SimVLAPolicy(PreTrainedPolicy):
             )
 
     def _get_default_peft_targets(self) -> dict:
-        return {"target_modules": PEFT_TARGET_MODULES, "modules_to_save": list(PEFT_FULLY_TRAINED)}
+        fully_trained = [*PEFT_FULLY_TRAINED, *self.model.vlm.fully_trained]
+        return {"target_modules": PEFT_TARGET_MODULES, "modules_to_save": fully_trained}
 
     # --- save / load -----------------------------------------------------------------------------------
     def _save_pretrained(self, save_directory: Path, state_dict=None) -> None:
         """LeRobot's save (config.json with vlm/, model.safetensors); `state_dict`: LeRobot 0.6.1 only."""
         self._refuse_if_inference_only("save")
         save_base_policy(self, save_directory, state_dict)
+        if isinstance(self.sample_actions, OnnxChunk):  # a push of an exported checkpoint carries onnx/
+            self.sample_actions.copy_to(Path(save_directory))
 
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
         """LeRobot 0.6.1's card method (main renders the card with a free function: compat.py)."""
@@ -437,13 +457,15 @@ class SimVLAPolicy(PreTrainedPolicy):
         )
         # LeRobot's loaders pass the config they parsed (with the command line's overrides): `saved` is the
         # file's own, against which the config and a fine-tune are checked; its rename warnings were shown
-        saved = load_config(path, warn_renames=config is None)
+        saved = load_config(path, warn_renames=config is None, expected=cls.name)
         config = config if config is not None else copy.deepcopy(saved)
         fine_tune = plan_fine_tune(config, saved, dataset_meta)
         check_same_model(config, saved, fine_tune is not None)
         check_saved_processors(path, saved)  # lerobot-eval loads them next, without any check of its own
         policy = cls(config, vlm_dir=vlm_dir_of(path), dataset_meta=dataset_meta if fine_tune else None)
         load_weights(policy, path / "model.safetensors", strict=strict, adapt=fine_tune and fine_tune.adapt)
+        if config.runtime == "onnxruntime":
+            policy.sample_actions = OnnxChunk(path, policy)  # refuses a missing or stale export
         policy.to(config.device)
         policy.eval()
         return policy

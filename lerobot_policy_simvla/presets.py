@@ -2,8 +2,8 @@
 
 `simvla-preset libero` prints the path of `simvla_libero.json`, so a pip install (no clone) runs
     lerobot-train --config_path=$(simvla-preset libero) [--flag=override ...]
-`simvla-preset` alone lists the presets. They are configs/ at the top of the repository; its README.md cites
-the paper row of each.
+`simvla-preset` alone lists the presets (`simvla2_<domain>`: SimVLA 2.0's). They are configs/ at the top of
+the repository; its README.md cites the paper row of each.
 """
 
 import argparse
@@ -26,13 +26,16 @@ PRESETS_DIR = _presets_dir()
 
 
 def names() -> list[str]:
-    return sorted(p.stem.removeprefix("simvla_") for p in PRESETS_DIR.glob("simvla_*.json"))
+    """SimVLA's presets by domain ('libero'), SimVLA 2.0's by file stem ('simvla2_libero')."""
+    return sorted(p.stem.removeprefix("simvla_") for p in PRESETS_DIR.glob("simvla*_*.json"))
 
 
 def preset_path(name: str) -> Path:
-    """The file of preset `name` ('libero' or 'simvla_libero' or 'simvla_libero.json')."""
-    stem = name.removesuffix(".json").removeprefix("simvla_")
-    path = PRESETS_DIR / f"simvla_{stem}.json"
+    """The file of preset `name` ('libero' or 'simvla_libero' or 'simvla_libero.json'; 'simvla2_libero')."""
+    stem = name.removesuffix(".json")
+    if not stem.startswith("simvla2_"):
+        stem = "simvla_" + stem.removeprefix("simvla_")
+    path = PRESETS_DIR / f"{stem}.json"
     if not path.is_file():
         raise FileNotFoundError(f"no SimVLA preset {name!r}: the presets are {', '.join(names())}")
     return path

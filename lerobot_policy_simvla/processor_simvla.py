@@ -25,6 +25,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file
 
 from .checks import check_stats
+from .compat import install_lerobot_patches
 from .configuration_simvla import SimVLAConfig
 
 logger = logging.getLogger(__name__)
@@ -44,8 +45,14 @@ class _CheckedStats:
 
     def __post_init__(self):
         super().__post_init__()
+        install_lerobot_patches()  # before LeRobot's loader reads the state file: its errors name it
         if self.stats:  # else a saved pipeline's step, whose stats come next, from its state file
             self._check_stats(self.pipeline_file)
+
+    def state_file_error(self, file, error: Exception) -> Exception:
+        """What LeRobot's loader raises when this step's state file (its stats) is missing, empty or
+        truncated (compat.load_step_state_naming_the_file): the file and the fix, as the policy's load."""
+        return stats_file_error(file, error, f"the stats of {self.pipeline_file}'s {type(self).__name__}")
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         super().load_state_dict(state)
@@ -75,12 +82,21 @@ class unnormalizer_processor(_CheckedStats, UnnormalizerProcessorStep):  # noqa:
     pipeline_file = f"{POLICY_POSTPROCESSOR_DEFAULT_NAME}.json"
 
 
+def stats_file_error(file, error: Exception, what: str = "") -> Exception:
+    """A stats file that is missing (FileNotFoundError) or does not parse (empty, truncated), named, with the
+    fix; `what` says whose stats it holds."""
+    about = f" ({what})" if what else ""
+    if isinstance(error, FileNotFoundError):
+        return FileNotFoundError(f"{file}{about} is missing: re-download it")
+    return ValueError(f"{file}{about} is truncated or corrupt ({error}): re-download or re-save it")
+
+
 def load_stats_file(file: Path) -> dict[str, dict]:
     """A saved (un)normalizer state file as {feature: {stat: tensor}} (it stores "observation.state.mean")."""
     try:
         flat = load_file(file)
     except SafetensorError as e:
-        raise ValueError(f"{file} is truncated or corrupt ({e}): re-download or re-save it") from e
+        raise stats_file_error(file, e) from e
     stats: dict[str, dict] = {}
     for name, tensor in flat.items():
         key, stat = name.rsplit(".", 1)
@@ -97,7 +113,7 @@ def saved_stats(spec_file: Path, step: dict) -> tuple[dict, str]:
         raise ValueError(f"{spec_file}: its (un)normalizer step names no stats file: re-download it")
     stats_file = spec_file.parent / step["state_file"]
     if not stats_file.is_file():
-        raise FileNotFoundError(f"{stats_file} ({spec_file.name}'s stats) is missing: re-download it")
+        raise stats_file_error(stats_file, FileNotFoundError(), f"{spec_file.name}'s stats")
     return load_stats_file(stats_file), str(stats_file)
 
 

@@ -3,9 +3,11 @@
 - the precision's autocast (`dtype`, T7; precision.py);
 - the authors' VLM freeze window (`vlm_freeze_steps`): only the action encoder and decoder train for the first
   N passes;
-- a per-step seed (`train_seed`): the noise, flow time and dropout of pass k depend on (train_seed, k, rank)
-  alone, so an interrupted and resumed run continues on the same trajectory (LeRobot's resume does not
-  restore the RNG stream exactly);
+- a per-step seed: the noise, flow time and dropout of pass k depend on (seed, k, rank) alone, so an
+  interrupted and resumed run continues on the same trajectory (LeRobot's resume does not restore the RNG
+  stream exactly). The seed is `train_seed`, or with train_seed=None the seed torch was given when the
+  policy was built: lerobot-train seeds torch with --seed before it builds the policy, and a resume again
+  with the run's own seed (its train_config.json), so --seed=1 and --seed=2 draw different noise;
 - one warning when the optimizer lacks the VLM's LR group (T6).
 
 The count of training forward passes drives them. The policy saves it with its weights (its
@@ -30,6 +32,10 @@ class TrainingSchedule:
     def __init__(self, policy):
         self.policy, self.config = policy, policy.config
         self.precision = TrainingPrecision(policy.config)
+        # The training stream's seed, read once now (see above); None keeps the global RNG, for a caller that
+        # seeds it itself before each pass (tests/fsdp2_probe.py's single-process replay of two ranks).
+        seed = policy.config.train_seed
+        self.seed: int | None = torch.initial_seed() if seed is None else seed
         self.optimizer_has_vlm_group = False  # set by the policy's get_optim_params
         self._host_count: int | None = None
         self._trains_outside_freeze: set[str] | None = None  # what trains, recorded at the first step
@@ -57,15 +63,14 @@ class TrainingSchedule:
 
     @contextlib.contextmanager
     def _seeded(self):
-        """Fork the global RNG and seed it from (train_seed, count, rank); train_seed=None keeps the global
-        RNG."""
-        if self.config.train_seed is None:
+        """Fork the global RNG and seed it from (seed, count, rank); seed=None keeps the global RNG."""
+        if self.seed is None:
             yield
             return
         rank = torch.distributed.get_rank() if torch.distributed.is_initialized() else 0
         device = self.policy.training_forward_passes.device
         with torch.random.fork_rng(devices=[device.index or 0] if device.type == "cuda" else []):
-            torch.manual_seed(hash((self.config.train_seed, self.forward_passes(), rank)) % 2**63)
+            torch.manual_seed(hash((self.seed, self.forward_passes(), rank)) % 2**63)
             yield
 
     def _apply_freeze_window(self):

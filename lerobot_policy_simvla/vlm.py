@@ -17,15 +17,24 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 from torch import Tensor, nn
-from transformers import AutoConfig, AutoModel, AutoTokenizer, PretrainedConfig, PreTrainedModel
+from transformers import (
+    AutoConfig,
+    AutoModel,
+    AutoTokenizer,
+    PretrainedConfig,
+    PreTrainedModel,
+    SiglipVisionModel,
+)
 
 logger = logging.getLogger(__name__)
 
 
 class VLMBackbone(nn.Module):
-    """Interface. `forward` takes normalised views (B, V, 3, S, S), a view mask (B, V) (False = an empty view,
-    masked out; None = every view is real), text ids (B, L) and a text mask (B, L) or None; it returns
-    Z_t (B, N, D) and its mask (None = attend to every token)."""
+    """Interface. `forward` takes normalised views (B, V, 3, S, S), a view mask (B, V_slots) (False = an empty
+    view, masked out; None = every view is real), text ids (B, L) and a text mask (B, L) or None; it returns
+    Z_t (B, N, D) and its mask (None = attend to every token). `shown`: the view slots the V views fill when
+    some slots are empty for the whole batch (an empty camera, a missing one): those never reach the vision
+    tower, and their tokens are zeros, masked out like any empty view's."""
 
     hidden_size: int
     patch_multiple: int  # image side must be a multiple of this
@@ -33,6 +42,15 @@ class VLMBackbone(nn.Module):
     # Its transformer-layer classes, FSDP2's wrap units (the names of each variant; those present are used).
     # Not transformers' `_no_split_modules`: Idefics3's names attention modules and a missing decoder layer.
     layer_classes: tuple[str, ...] = ()
+    # Its modules with no pretrained value, which LoRA must train fully (PEFT's modules_to_save), not adapt.
+    fully_trained: tuple[str, ...] = ()
+
+    @classmethod
+    def load(cls, source, hf_config, load_weights: bool, tokenizer) -> tuple["VLMBackbone", PretrainedConfig]:
+        """The backbone of `source` (`load_backbone`) and the config a checkpoint saves to rebuild it; a VLM
+        embeds text with its own table, so the tokenizer only sizes a backbone without one."""
+        model = AutoModel.from_pretrained(source) if load_weights else AutoModel.from_config(hf_config)
+        return cls(model), hf_config
 
     def view_tokens(self, pixels: torch.Tensor) -> torch.Tensor:  # (N, 3, S, S) -> (N, T, D)
         raise NotImplementedError
@@ -43,11 +61,16 @@ class VLMBackbone(nn.Module):
     def fuse(self, embeds: torch.Tensor, token_mask: torch.Tensor | None) -> torch.Tensor:
         raise NotImplementedError
 
-    def forward(self, images, image_mask, input_ids, text_mask):
+    def forward(self, images, image_mask, input_ids, text_mask, shown: tuple[int, ...] | None = None):
         b, v = images.shape[:2]
         views = self.view_tokens(images.flatten(0, 1))  # (B·V, T, D): T tokens per view
-        tokens_per_view = views.shape[1]
-        views = views.reshape(b, v * tokens_per_view, views.shape[2])  # (B, V·T, D)
+        tokens_per_view, width = views.shape[1:]
+        views = views.reshape(b, v, tokens_per_view, width)
+        if shown is not None:  # the empty slots' tokens: zeros, which their mask keeps from every other token
+            slots = views.new_zeros(b, image_mask.shape[1], tokens_per_view, width)
+            slots[:, list(shown)] = views
+            views, v = slots, image_mask.shape[1]
+        views = views.reshape(b, v * tokens_per_view, width)  # (B, V·T, D)
         token_mask = None
         if text_mask is not None or image_mask is not None:  # padded text, or empty views
             text_mask = torch.ones_like(input_ids, dtype=torch.bool) if text_mask is None else text_mask
@@ -142,23 +165,80 @@ class Florence2Backbone(VLMBackbone):
         return self.encoder(inputs_embeds=embeds, attention_mask=token_mask).last_hidden_state
 
 
-BACKBONES = {"idefics3": SmolVLMBackbone, "smolvlm": SmolVLMBackbone, "florence2": Florence2Backbone}
+class SigLIPBackbone(VLMBackbone):
+    """SimVLA 2.0's encoder: no language model. A SigLIP vision tower (its pooling head dropped) gives each
+    view its patch tokens (`last_hidden_state`, position embeddings interpolated for other sizes); the
+    instruction's tokens are a randomly initialised embedding at the tower's width (PyTorch's N(0, 1)),
+    trained with the rest. Z_t is their concatenation: nothing mixes them before the action head."""
+
+    layer_classes = ("SiglipEncoderLayer",)
+    fully_trained = ("text_embedding",)  # random init: nothing pretrained for a low-rank update to adapt
+
+    def __init__(self, tower: nn.Module, vocab_size: int):
+        super().__init__()
+        self.vision_model = tower  # SiglipVisionModel without its head
+        self.hidden_size = tower.config.hidden_size
+        self.patch_multiple = tower.config.patch_size  # any multiple: the positions are interpolated
+        self.text_embedding = nn.Embedding(vocab_size, self.hidden_size)
+
+    @classmethod
+    def load(cls, source, hf_config, load_weights, tokenizer):
+        """The vision part of a full SigLIP (text and vision) or of a vision-only folder; the saved config is
+        the vision config alone, without the head, so a checkpoint rebuilds just the tower."""
+        config = hf_config.vision_config if hasattr(hf_config, "vision_config") else hf_config
+        config.vision_use_head = False
+        tower = SiglipVisionModel.from_pretrained(source, config=config) if load_weights else None
+        return cls(tower or SiglipVisionModel(config), len(tokenizer)), config
+
+    def view_tokens(self, pixels):
+        pixels = pixels.to(self.vision_model.get_input_embeddings().weight.dtype)
+        return self.vision_model(pixel_values=pixels, interpolate_pos_encoding=True).last_hidden_state
+
+    def text_embeddings(self, input_ids):
+        return self.text_embedding(input_ids)
+
+    def forward(self, images, image_mask, input_ids, text_mask, shown: tuple[int, ...] | None = None):
+        """Only real views enter the sequence: [their tokens in slot order | the text's]. A slot empty for the
+        whole batch (`shown` leaves it out) adds no token; a LeRobot batch never lacks a view in some samples
+        only. The mask exists only with the text mask (mask_padding): pads are attended otherwise."""
+        b = images.shape[0]
+        views = self.view_tokens(images.flatten(0, 1))  # (B·V, T, D)
+        views = views.reshape(b, -1, views.shape[-1])  # (B, V·T, D)
+        token_mask = None
+        if text_mask is not None:
+            token_mask = torch.cat([text_mask.new_ones(b, views.shape[1]), text_mask], dim=1)
+        return torch.cat([views, self.text_embeddings(input_ids).to(views.dtype)], dim=1), token_mask
 
 
-def load_backbone(source: str | Path, load_weights: bool) -> tuple[VLMBackbone, PretrainedConfig]:
-    """Build the backbone from a hub id or a directory: pretrained weights, or random init from its config."""
+BACKBONES = {
+    "idefics3": SmolVLMBackbone,
+    "smolvlm": SmolVLMBackbone,
+    "florence2": Florence2Backbone,
+    "siglip": SigLIPBackbone,  # a full SigLIP (SigLIP 2's fixed-resolution checkpoints are this type too)
+    "siglip_vision_model": SigLIPBackbone,
+}
+
+
+def load_backbone(
+    source: str | Path, load_weights: bool, tokenizer=None
+) -> tuple[VLMBackbone, PretrainedConfig]:
+    """Build the backbone from a hub id or a directory: pretrained weights, or random init from its config.
+    Returns it with the config a checkpoint saves (vlm/) to rebuild it. `tokenizer`: the instruction's, which
+    sizes the text embedding of a backbone without a language model."""
     hf_config = AutoConfig.from_pretrained(source)
     if hf_config.model_type not in BACKBONES:
         raise ValueError(
             f"VLM {source!r} has model_type {hf_config.model_type!r}; supported: {sorted(BACKBONES)}. "
             "Add a VLMBackbone subclass in lerobot_policy_simvla/vlm.py to use another VLM"
         )
-    model = AutoModel.from_pretrained(source) if load_weights else AutoModel.from_config(hf_config)
-    return BACKBONES[hf_config.model_type](model), hf_config
+    return BACKBONES[hf_config.model_type].load(source, hf_config, load_weights, tokenizer)
 
 
-def load_tokenizer(source: str | Path):
+def load_tokenizer(source: str | Path, padding_side: str):
+    """The tokenizer of `source`, padding on `padding_side` (the config's tokenizer_padding_side, the side the
+    checkpoint trained with) whatever its tokenizer_config.json says; a re-save writes that side."""
     tokenizer = AutoTokenizer.from_pretrained(source)
+    tokenizer.padding_side = padding_side
     if tokenizer.pad_token_id is None:
         raise ValueError(
             f"tokenizer of {source!r} has no pad token; SimVLA pads instructions to a fixed length"
@@ -215,18 +295,16 @@ def image_stats(config) -> tuple[Tensor, Tensor]:
     )
 
 
-def views_to_pixels(views: tuple[Tensor | None, ...], config, mean: Tensor, std: Tensor) -> Tensor:
-    """(B, V, 3, S, S) VLM input: each view resized to image_size, an empty slot all zeros, then the image
-    `mean` / `std` (1, 1, 3, 1, 1). Runs inside the model (and its compiled graph), on the device."""
+def views_to_pixels(views: list[Tensor], config, mean: Tensor, std: Tensor) -> Tensor:
+    """(B, V, 3, S, S) VLM input: each view resized to image_size, then the image `mean` / `std`
+    (1, 1, 3, 1, 1). Runs inside the model (and its compiled graph), on the device."""
     size, mode = (config.image_size, config.image_size), config.resize_interpolation
-    shown = [v for v in views if v is not None][0]
-    empty = shown.new_zeros(shown.shape[0], 3, *size)
     resized = [
-        empty if v is None
-        else v if v.shape[-2:] == size
+        v
+        if v.shape[-2:] == size
         else F.interpolate(v, size=size, mode=mode, antialias=True, align_corners=False)
         for v in views
-    ]  # fmt: skip
+    ]
     return (torch.stack(resized, dim=1) - mean) / std
 
 

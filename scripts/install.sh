@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
 # Create a virtual environment with Python 3.12 (LeRobot needs it) and install this package with its extras.
-# Usage: bash scripts/install.sh [extras]   (default extras: libero,deploy,simpler,bench,test; venv: .venv)
+# Usage: bash scripts/install.sh [extras]   (default extras: libero,deploy,simpler,bench,onnx,test; venv: .venv)
 #   VENV=.venv-main LEROBOT_WHEEL=<lerobot main wheel> bash scripts/install.sh deploy,ema,test
 #     the same package against LeRobot main (a wheel built from its main branch) in a second venv; pip's
 #     cache makes the shared packages (torch, transformers, ...) a local copy, not a second download.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-EXTRAS=${1:-libero,deploy,simpler,bench,test}
+EXTRAS=${1:-libero,deploy,simpler,bench,onnx,test}
 VENV=${VENV:-.venv}
 PIP=("$VENV/bin/python" -m pip install -q)
 

@@ -20,7 +20,7 @@ TESTS = ["tests/test_paper_contract.py", "tests/test_policy.py", "tests/test_act
 SKIP = {  # defaults no test can pin: what the field is for is documented at the field
     "load_vlm_weights",  # True downloads the VLM, impossible offline; the tests pass False
     "noise_seed",  # None = lerobot's --seed; any int is as valid a default
-    "train_seed",  # any int is as valid a default; resume exactness is tested with it set
+    "train_seed",  # None = the run's --seed: pinned through lerobot-train (tests/test_train_cli.py)
 }
 
 

@@ -86,6 +86,49 @@ def tiny_florence2(tmp_path_factory) -> Path:
     return build_tiny_florence2(tmp_path_factory.mktemp("tiny_florence2"))
 
 
+@pytest.fixture(scope="session")
+def tiny_siglip(tmp_path_factory) -> Path:
+    """A full SigLIP (text and vision towers) of the real classes at tiny width: SimVLA 2.0's tower source."""
+    from lerobot_policy_simvla.tools.offline_vlm import build_tiny_siglip
+
+    return build_tiny_siglip(tmp_path_factory.mktemp("tiny_siglip"))
+
+
+@pytest.fixture(scope="session")
+def tiny_wordpiece(tmp_path_factory) -> Path:
+    """An uncased BERT WordPiece tokenizer over a small vocabulary: SimVLA 2.0's tokenizer source."""
+    from lerobot_policy_simvla.tools.offline_vlm import build_wordpiece_tokenizer
+
+    return build_wordpiece_tokenizer(tmp_path_factory.mktemp("tiny_wordpiece"))
+
+
+def tiny_simvla2_flags(siglip_dir: Path, tokenizer_dir: Path) -> list[str]:
+    """`--policy.type=simvla2` at the tiny size: SigLIP tower and WordPiece tokenizer built offline."""
+    return [
+        "--policy.type=simvla2",
+        *tiny_policy_flags(siglip_dir),
+        f"--policy.tokenizer_name={tokenizer_dir}",
+    ]
+
+
+def make_simvla2_config(siglip_dir: Path, tokenizer_dir: Path, **overrides):
+    """make_config's tiny model as a SimVLA 2.0 (SigLIP tower, WordPiece tokenizer)."""
+    from lerobot_policy_simvla import SimVLA2Config
+
+    return make_config(siglip_dir, config_class=SimVLA2Config, tokenizer_name=str(tokenizer_dir), **overrides)
+
+
+def tiny_policy_of(policy_type: str, request, **overrides):
+    """make_config's tiny model as a policy of `policy_type` ("simvla": SmolVLM; "simvla2": SigLIP and
+    WordPiece), its backbones from the session fixtures (`request`): one test body for both types."""
+    from lerobot_policy_simvla import SimVLA2Policy, SimVLAPolicy
+
+    if policy_type == "simvla":
+        return SimVLAPolicy(make_config(request.getfixturevalue("tiny_smolvlm"), **overrides))
+    tiny = [request.getfixturevalue(name) for name in ("tiny_siglip", "tiny_wordpiece")]
+    return SimVLA2Policy(make_simvla2_config(*tiny, **overrides))
+
+
 def write_dataset(
     root: Path,
     repo_id: str = "local/tiny",
@@ -212,7 +255,8 @@ def render_card(policy, dataset_repo_id: str = "local/tiny", dataset_meta=None, 
     return generate_model_card(c, cfg=train, dataset_meta=dataset_meta)
 
 
-def make_config(vlm_dir: Path, **overrides):
+def make_config(vlm_dir: Path, config_class=None, **overrides):
+    """A tiny two-camera LIBERO-shaped config (`config_class`: SimVLAConfig unless given)."""
     from lerobot.configs import FeatureType, PolicyFeature
 
     from lerobot_policy_simvla import SimVLAConfig
@@ -233,7 +277,7 @@ def make_config(vlm_dir: Path, **overrides):
         output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
     )
     kwargs.update(overrides)
-    return SimVLAConfig(**kwargs)
+    return (config_class or SimVLAConfig)(**kwargs)
 
 
 def make_batch(batch_size: int = 2, chunk: int = 10, seed: int = 0, size: int = 32) -> dict:
@@ -258,6 +302,10 @@ def train_two_steps(out: Path, *flags: str) -> Path:
     return out / "checkpoints" / "last" / "pretrained_model"
 
 
+# the fixture of each policy type's checkpoint written by lerobot-train, for a test run on both types
+TRAINED_CHECKPOINT = {"simvla": "trained_checkpoint", "simvla2": "trained_simvla2_checkpoint"}
+
+
 @pytest.fixture(scope="session")
 def trained_checkpoint(tiny_dataset, tiny_smolvlm, tmp_path_factory) -> Path:
     """A `pretrained_model/` written by the real lerobot-train (2 steps)."""
@@ -267,4 +315,15 @@ def trained_checkpoint(tiny_dataset, tiny_smolvlm, tmp_path_factory) -> Path:
         "--dataset.repo_id=local/tiny",
         f"--dataset.root={tiny_dataset}",
         *tiny_policy_flags(tiny_smolvlm),
+    )
+
+
+@pytest.fixture(scope="session")
+def trained_simvla2_checkpoint(tiny_dataset, tiny_siglip, tiny_wordpiece, tmp_path_factory) -> Path:
+    """A SimVLA 2.0 `pretrained_model/` written by the real lerobot-train (2 steps), offline."""
+    return train_two_steps(
+        tmp_path_factory.mktemp("trained_simvla2") / "run",
+        *tiny_simvla2_flags(tiny_siglip, tiny_wordpiece),
+        "--dataset.repo_id=local/tiny",
+        f"--dataset.root={tiny_dataset}",
     )

@@ -1,7 +1,7 @@
 """Test helper (not a test): one rank of a 2-process FSDP2 training of a tiny SimVLA on the CPU (gloo).
 
     torchrun --standalone --nproc_per_node=2 tests/fsdp2_probe.py --vlm=DIR --out=DIR --steps=N \
-        [--save_after=K] [--resume_from=CKPT] [--prefix_cache]
+        [--save_after=K] [--resume_from=CKPT] [--prefix_cache] [--tokenizer=DIR]
 
 The policy is built as the tests build it (conftest.make_config, seeded: every rank starts from the same
 weights) and sharded with torch's own `fully_shard` on a gloo CPU mesh: first every module of the classes
@@ -11,6 +11,7 @@ weights) and sharded with torch's own `fully_shard` on a gloo CPU mesh: first ev
 `--save_after=K`: after K steps, model and optimizer are saved, sharded, through torch.distributed.checkpoint
 (DCP) to DIR/ckpt. `--resume_from=CKPT`: new processes load such a checkpoint and continue from its step.
 `--prefix_cache`: the head with prefix_cache=True (its blocks' prefix_forward runs the context).
+`--tokenizer=DIR`: a SimVLA 2.0 (conftest.make_simvla2_config) of the SigLIP `--vlm` and this tokenizer.
 Each rank writes DIR/rank<R>.json: its losses, the wrapped classes and each parameter's local shard size.
 """
 
@@ -26,15 +27,20 @@ GLOBAL_BATCH, WORLD = 4, 2
 LR = 1e-3
 
 
-def build_policy(vlm: str, prefix_cache: bool = False):
-    from conftest import make_config
+def build_policy(vlm: str, prefix_cache: bool = False, tokenizer: str | None = None):
+    from conftest import make_config, make_simvla2_config
 
-    from lerobot_policy_simvla import SimVLAPolicy
+    from lerobot_policy_simvla import SimVLA2Policy, SimVLAPolicy
 
     torch.manual_seed(0)
-    # fp32; train_seed=None: the policy keeps the global RNG, which rank_loss seeds
-    config = make_config(Path(vlm), dtype="float32", train_seed=None, prefix_cache=prefix_cache)
-    return SimVLAPolicy(config).train()
+    flags = dict(dtype="float32", prefix_cache=prefix_cache)  # fp32
+    if tokenizer is None:
+        policy = SimVLAPolicy(make_config(Path(vlm), **flags)).train()
+    else:  # every weight trains from the first step: no freeze window
+        config = make_simvla2_config(Path(vlm), Path(tokenizer), vlm_freeze_steps=0, **flags)
+        policy = SimVLA2Policy(config).train()
+    policy.schedule.seed = None  # the policy keeps the global RNG, which rank_loss seeds
+    return policy
 
 
 def make_optimizer(policy):
@@ -51,11 +57,13 @@ def rank_loss(policy, step: int, rank: int):
     return loss
 
 
-def reference(vlm: str, steps: int, start: int = 0, ranks=(0, 1), prefix_cache=False) -> list[list[float]]:
+def reference(
+    vlm: str, steps: int, start: int = 0, ranks=(0, 1), prefix_cache=False, tokenizer=None
+) -> list[list[float]]:
     """Unsharded, in one process: each step the ranks' halves, their gradients averaged as FSDP's
     reduce-scatter does. `ranks=(0,)`: rank 0's gradient only (no averaging), `start`: a fresh policy
     begins at that step (the two negative controls of tests/test_fsdp2.py)."""
-    policy = build_policy(vlm, prefix_cache)
+    policy = build_policy(vlm, prefix_cache, tokenizer)
     optimizer = make_optimizer(policy)
     losses = [[] for _ in range(WORLD)]
     for step in range(start, steps):
@@ -77,6 +85,7 @@ def main() -> None:
     parser.add_argument("--save_after", type=int)
     parser.add_argument("--resume_from")
     parser.add_argument("--prefix_cache", action="store_true")
+    parser.add_argument("--tokenizer")
     args = parser.parse_args()
 
     import torch.distributed as dist
@@ -90,7 +99,7 @@ def main() -> None:
     dist.init_process_group("gloo")
     rank = dist.get_rank()
     mesh = init_device_mesh("cpu", (dist.get_world_size(),))
-    policy = build_policy(args.vlm, args.prefix_cache)
+    policy = build_policy(args.vlm, args.prefix_cache, args.tokenizer)
     units = set(fsdp_wrap_units(policy.model))
     modules = [m for m in policy.modules() if type(m).__name__ in units]
     wrapped = [type(m).__name__ for m in modules]  # before fully_shard, which makes a Block an FSDPBlock

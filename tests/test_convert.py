@@ -198,6 +198,7 @@ def test_converted_policy_matches_the_reference_forward(tmp_path, tiny_smolvlm):
         5,
     )
     assert cfg.cameras == ["observation.images.image", "observation.images.image2"]
+    assert cfg.tokenizer_padding_side == "right"  # the authors' processor right-pads to max_length
     g = torch.Generator().manual_seed(3)
     images = [torch.rand(2, 3, 256, 256, generator=g), torch.rand(2, 3, 256, 256, generator=g)]
     state, noise = torch.randn(2, 8, generator=g), torch.randn(2, CHUNK, 7, generator=g)

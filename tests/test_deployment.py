@@ -2,14 +2,24 @@
 compile flag rollout sets, and the model card. The real lerobot-rollout runs are in test_rollout.py, the
 async policy server in test_policy_server.py."""
 
+import dataclasses
 import json
 
 import pytest
 import torch
-from conftest import make_batch, make_config, render_card, run_cli, tiny_policy_flags, train_two_steps
+from conftest import (
+    TRAINED_CHECKPOINT,
+    make_batch,
+    make_config,
+    render_card,
+    run_cli,
+    tiny_policy_flags,
+    tiny_policy_of,
+    train_two_steps,
+)
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
-from lerobot_policy_simvla import SimVLAPolicy, modeling_simvla
+from lerobot_policy_simvla import SimVLAPolicy
 from lerobot_policy_simvla.vlm import image_stats, views_to_pixels
 
 
@@ -120,8 +130,25 @@ def test_missing_cameras_leave_empty_views_masked_out_of_the_vlm(tiny_smolvlm, m
     ]
     inputs = policy.prepare_inputs(batch)  # image2 missing; empty_camera_0 always empty
     assert inputs.image_mask.tolist() == [[True, False, False]] * 2
-    # The VLM's tokens for the present view and the text do not depend on what the empty views hold.
-    vlm, images = policy.model.vlm, views_to_pixels(inputs.views, policy.config, *image_stats(policy.config))
+    # The empty slots never reach the vision tower: one view per sample is encoded, not three.
+    encoded = []
+    view_tokens = policy.model.vlm.view_tokens
+    monkeypatch.setattr(
+        policy.model.vlm, "view_tokens", lambda px: encoded.append(len(px)) or view_tokens(px)
+    )
+    noise = torch.randn(2, policy.config.chunk_size, policy.config.action_dim)
+    with torch.no_grad():
+        actions = policy.model.sample_actions(inputs, noise)
+        assert encoded == [2]
+        # ... and the actions are bit for bit those of encoding the empty slots as black views, masked out
+        # (what the model did before it skipped them)
+        black = tuple(torch.zeros_like(inputs.views[0]) if v is None else v for v in inputs.views)
+        assert torch.equal(
+            policy.model.sample_actions(dataclasses.replace(inputs, views=black), noise), actions
+        )
+        assert encoded == [2, 6]
+    # The VLM's tokens for the present view and the text do not depend on what the masked views hold.
+    vlm, images = policy.model.vlm, views_to_pixels(black, policy.config, *image_stats(policy.config))
     noisy = images.clone()
     noisy[:, 1:] = torch.randn_like(noisy[:, 1:])
     z, mask = vlm(images, inputs.image_mask, inputs.input_ids, inputs.text_mask)
@@ -129,12 +156,6 @@ def test_missing_cameras_leave_empty_views_masked_out_of_the_vlm(tiny_smolvlm, m
     assert torch.allclose(z[mask], z_noisy[mask], atol=1e-5)
     per_view = (mask.shape[1] - inputs.input_ids.shape[1]) // 3
     assert mask[:, :per_view].all() and not mask[:, per_view : 3 * per_view].any()  # the head's mask too
-    # ... and so the actions do not either: the model's own observe passes the view mask on
-    noise = torch.randn(2, policy.config.chunk_size, policy.config.action_dim)
-    with torch.no_grad():
-        actions = policy.model.sample_actions(inputs, noise)
-        monkeypatch.setattr(modeling_simvla, "views_to_pixels", lambda views, config, mean, std: noisy)
-        assert torch.allclose(policy.model.sample_actions(inputs, noise), actions, atol=1e-5)
 
 
 def test_train_and_predict_with_a_camera_missing(tiny_smolvlm):
@@ -180,15 +201,32 @@ def test_model_card_keeps_lerobots_card_and_adds_simvlas(tiny_smolvlm, tiny_data
 
 
 # --- LoRA / PEFT ----------------------------------------------------------------------------------------
-def test_lora_defaults_target_attention_and_train_the_action_io_fully(tiny_smolvlm, tmp_path):
-    policy = tiny_policy(tiny_smolvlm, vlm_freeze_steps=1)
+# per policy type: the VLM's language model that gets adapters (SimVLA 2.0 has none), and the modules trained
+# fully (PEFT's modules_to_save): the action I/O, the VLM→head projection, SimVLA 2.0's random text embedding
+LORA = {
+    "simvla": ("text_model", {"action_encoder", "action_decoder", "context_proj"}),
+    "simvla2": (None, {"action_encoder", "action_decoder", "context_proj", "text_embedding"}),
+}
+
+
+@pytest.mark.parametrize("policy_type", sorted(LORA))
+def test_lora_defaults_target_attention_and_train_the_action_io_fully(policy_type, request, tmp_path):
+    torch.manual_seed(0)
+    policy = tiny_policy_of(policy_type, request, vlm_freeze_steps=1).eval()
     policy.config.pretrained_path = str(tmp_path)  # PEFT refuses to wrap a policy trained from scratch
     peft_policy = policy.wrap_with_peft(peft_cli_overrides={"method_type": "LORA", "r": 4})
     trainable = {n for n, p in peft_policy.named_parameters() if p.requires_grad}
-    assert any("text_model" in n and "q_proj.lora_A" in n for n in trainable)
+    language_model, fully_trained = LORA[policy_type]
+    vlm_adapters = [n for n in trainable if ".vlm." in n and "lora_A" in n]
+    if language_model:  # the adapters of the VLM: in its language model's attention
+        assert any("q_proj" in n for n in vlm_adapters)
+        assert all(f"{language_model}." in n for n in vlm_adapters)
+    else:  # SimVLA 2.0 has no language model, and its vision tower stays frozen
+        assert not vlm_adapters
     assert any("head.blocks.0.attn.qkv.lora_A" in n for n in trainable)
     assert not any("vision_model" in n for n in trainable)
-    assert any("action_encoder.modules_to_save" in n for n in trainable)
+    saved = {n.split(".modules_to_save.")[0].rsplit(".", 1)[-1] for n in trainable if "modules_to_save" in n}
+    assert saved == fully_trained
     assert not any("lora" not in n and "modules_to_save" not in n for n in trainable)  # base frozen
     # The freeze schedule (vlm_freeze_steps=1) pauses the adapters for one step, then restores exactly
     # what PEFT made trainable: never a frozen base weight.
@@ -198,12 +236,14 @@ def test_lora_defaults_target_attention_and_train_the_action_io_fully(tiny_smolv
     assert {n for n, p in peft_policy.named_parameters() if p.requires_grad} == trainable
 
 
+@pytest.mark.parametrize("policy_type", sorted(LORA))
 def test_lerobot_train_lora_then_lerobot_eval_loads_the_adapter(
-    trained_checkpoint, tiny_dataset, tiny_smolvlm, tmp_path
+    policy_type, request, tiny_dataset, tiny_smolvlm, tmp_path
 ):
+    checkpoint = request.getfixturevalue(TRAINED_CHECKPOINT[policy_type])
     adapter = train_two_steps(
         tmp_path / "lora",
-        f"--policy.path={trained_checkpoint}",
+        f"--policy.path={checkpoint}",
         *[f for f in tiny_policy_flags(tiny_smolvlm) if f.startswith(("--policy.device", "--policy.push"))],
         "--peft.method_type=LORA",
         "--peft.r=4",
@@ -212,7 +252,7 @@ def test_lerobot_train_lora_then_lerobot_eval_loads_the_adapter(
     )
     assert (adapter / "adapter_config.json").is_file() and (adapter / "adapter_model.safetensors").is_file()
     adapter_config = json.loads((adapter / "adapter_config.json").read_text())
-    assert set(adapter_config["modules_to_save"]) == {"action_encoder", "action_decoder", "context_proj"}
+    assert set(adapter_config["modules_to_save"]) == LORA[policy_type][1]
     run_cli(
         "lerobot-eval",
         f"--policy.path={adapter}",

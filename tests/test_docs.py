@@ -16,7 +16,8 @@ test_every_name_a_doc_gives_exists. Each name of this project that is read must 
   our commands (simvla-*, python -m lerobot_policy_simvla..., the .py and .sh of benchmarks/, scripts/,
   examples/, tests/) is an option of that command: a "--x" string of its source or of a project module it
   imports, a `case` pattern of a shell script, a DEFAULT key of learning.py's run_parser, and for
-  simvla-policy-server LeRobot's PolicyServerConfig fields. `simvla-preset x` needs configs/simvla_x.json.
+  simvla-policy-server LeRobot's PolicyServerConfig fields. `simvla-preset x` needs configs/simvla_x.json
+  (`simvla2_x`: configs/simvla2_x.json).
   Flags of outside commands (lerobot-*, torchrun, accelerate, pip, ...) and dotted flags other than
   --policy. and --env. (LeRobot's --dataset., --eval., ...; ours take none) are not ours. A flag with no
   command before it is an option of any of our commands, or ALLOWED;
@@ -311,7 +312,8 @@ def check_command(tree: Tree, text: str) -> list[tuple[str, str | None]]:
             elif word.startswith(OUTSIDE_COMMANDS):
                 command = "outside"
         for preset in re.findall(r"simvla-preset\s+([\w-]+)", part):
-            missing = f"configs/simvla_{preset}.json" not in tree.files
+            stem = preset if preset.startswith("simvla2_") else f"simvla_{preset}"
+            missing = f"configs/{stem}.json" not in tree.files
             problems.append(
                 (f"simvla-preset {preset}", "no such configs/simvla_<name>.json" if missing else None)
             )

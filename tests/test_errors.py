@@ -3,6 +3,8 @@
 import json
 import logging
 import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -469,6 +471,11 @@ def _retype(path):
     (path / "config.json").write_text(json.dumps(cfg | {"type": "act"}))
 
 
+def _refused_dtype(path):
+    cfg = json.loads((path / "config.json").read_text())
+    (path / "config.json").write_text(json.dumps(cfg | {"dtype": "float16"}))
+
+
 CHECKPOINT_CASES = {
     "unknown type": (_retype, "type 'act'"),
     "missing key": (
@@ -481,6 +488,8 @@ CHECKPOINT_CASES = {
     ),
     "wrong shape": (_edit_weights(lambda sd: sd | {"model.head.norm.bias": torch.zeros(5)}), "shapes"),
     "truncated file": (_truncate, "truncated or corrupt"),
+    # draccus says only "Couldn't instantiate class SimVLAConfig"; the file, the field and the reason lead
+    "refused value in config.json": (_refused_dtype, r"^\S+/config\.json: dtype='float16' is not a policy"),
 }
 
 
@@ -489,6 +498,20 @@ def test_bad_checkpoint(saved, tmp_path, case):
     edit, message = CHECKPOINT_CASES[case]
     with pytest.raises(ValueError, match=message):
         SimVLAPolicy.from_pretrained(corrupted_copy(saved, tmp_path, edit))
+
+
+def test_a_refused_value_in_config_json_reaches_the_user_through_lerobot_eval(saved, tiny_dataset, tmp_path):
+    """lerobot-eval --policy.path parses config.json with draccus before any plugin code loads it, and draccus
+    replaces the reason with "Couldn't instantiate class SimVLAConfig": the config logs its reason first."""
+    path = corrupted_copy(saved, tmp_path, _refused_dtype)
+    flags = ["--env.type=dataset_replay", "--env.repo_id=local/tiny", f"--env.root={tiny_dataset}"]
+    flags += ["--env.episodes=[1]", "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu"]
+    proc = run_cli(
+        "lerobot-eval", f"--policy.path={path}", *flags, f"--output_dir={tmp_path / 'eval'}", check=False
+    )
+    reason, lerobots = "dtype='float16' is not a policy precision", "Couldn't instantiate class SimVLAConfig"
+    assert proc.returncode != 0 and lerobots in proc.stderr, proc.stderr[-3000:]
+    assert reason in proc.stderr.split(lerobots)[0], proc.stderr[-3000:]
 
 
 def test_partial_loading_is_an_explicit_opt_out(saved, tmp_path, caplog):
@@ -536,6 +559,12 @@ def _empty(file):
     return lambda path: (path / file).write_bytes(b"")
 
 
+def _halve(file):
+    return lambda path: (path / file).write_bytes(
+        (path / file).read_bytes()[: (path / file).stat().st_size // 2]
+    )
+
+
 PROCESSOR_CASES = {
     "state stats removed": (
         _edit_stats(
@@ -561,6 +590,7 @@ PROCESSOR_CASES = {
         r"shape \(6,\)",
     ),
     "zero-byte file": (_empty(PRE_STATS), "truncated or corrupt"),
+    "truncated stats file": (_halve(POST_STATS), "truncated or corrupt"),
     "file missing": (lambda path: (path / POST_STATS).unlink(), "is missing"),
 }
 
@@ -573,6 +603,7 @@ PROCESSOR_REASONS = {  # case: the file, the feature and the fix its message nam
     "1-element stats": (POST_STATS, "'action'", FIX_SAVED_STATS),
     "wrong dimension": (PRE_STATS, "'action'", FIX_SAVED_STATS),
     "zero-byte file": (PRE_STATS, "", "re-download or re-save it"),  # no feature: the file does not parse
+    "truncated stats file": (POST_STATS, "", "re-download or re-save it"),
     "file missing": (POST_STATS, "", "re-download it"),
 }
 
@@ -627,6 +658,75 @@ def test_saved_processors_are_checked_with_their_own_mapping_and_features(saved_
 
     with pytest.raises(ValueError, match="observation.state.*missing"):
         SimVLAPolicy.from_pretrained(corrupted_copy(saved_with_processors, tmp_path / "b", no_config))
+
+
+# --- today's processors (SimVLA's checked steps, a state file each): a stats file that is missing, empty or
+# truncated names itself and the fix wherever it loads: with the policy (SimVLAPolicy.from_pretrained, so
+# lerobot-eval and a resume) and on its own, through LeRobot's loader (make_pre_post_processors)
+PRE_STATE, POST_STATE = "policy_preprocessor_step_3.safetensors", "policy_postprocessor_step_0.safetensors"
+
+
+@pytest.fixture(scope="module")
+def saved_with_checked_processors(policy, tmp_path_factory):
+    path = tmp_path_factory.mktemp("ckpt_checked") / "p"
+    policy.save_pretrained(path)
+    for pipeline in make_simvla_pre_post_processors(policy.config, STATS):
+        pipeline.save_pretrained(path)
+    return path
+
+
+STATS_FILE_CASES = {  # case: the edit, the error, the file its message starts with, the fix it ends with
+    "stats file empty": (_empty(PRE_STATE), ValueError, PRE_STATE, "re-download or re-save it"),
+    "stats file truncated": (
+        _halve(POST_STATE),
+        ValueError,
+        POST_STATE,
+        "re-download or re-save it",
+    ),
+    "stats file missing": (
+        lambda path: (path / PRE_STATE).unlink(),
+        FileNotFoundError,
+        PRE_STATE,
+        "re-download it",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", STATS_FILE_CASES)
+def test_a_bad_stats_file_names_itself_and_the_fix_through_either_loader(
+    policy, saved_with_checked_processors, tmp_path, case
+):
+    from lerobot.policies.factory import make_pre_post_processors
+
+    edit, error, file, fix = STATS_FILE_CASES[case]
+    path = corrupted_copy(saved_with_checked_processors, tmp_path, edit)
+    for load in (
+        lambda: SimVLAPolicy.from_pretrained(path),
+        lambda: make_pre_post_processors(policy.config, pretrained_path=str(path)),
+    ):
+        with pytest.raises(error) as err:
+            load()
+        message = str(err.value)
+        assert message.startswith(str(path / file)) and message.endswith(fix), message
+
+
+def test_lerobots_loader_names_a_bad_stats_file_in_a_process_that_built_no_policy(
+    saved_with_checked_processors, tmp_path
+):
+    """The checked step, built by LeRobot's loader before it reads the step's state file, has that read's
+    errors name the file (compat.load_step_state_naming_the_file): no SimVLA policy need be built first."""
+    path = corrupted_copy(saved_with_checked_processors, tmp_path, _empty(PRE_STATE))
+    script = (
+        "from lerobot.processor import PolicyProcessorPipeline as P\n"
+        f"P.from_pretrained({str(path)!r}, config_filename='policy_preprocessor.json')\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"ValueError: {path / PRE_STATE} (the stats of policy_preprocessor.json's "), last
+    assert last.endswith(
+        "is truncated or corrupt (Error while deserializing header: header too small): "
+        "re-download or re-save it"
+    ), last
 
 
 # --- paths ------------------------------------------------------------------------------------------------

@@ -11,10 +11,12 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
-from conftest import TWO_STEPS, assert_pinned, pin_for_this_cpu, run_cli
+from conftest import TRAINED_CHECKPOINT, TWO_STEPS, assert_pinned, pin_for_this_cpu, run_cli
+from lerobot.policies.factory import get_policy_class
 from safetensors.torch import load_file
 
 from lerobot_policy_simvla import SimVLAConfig, SimVLAPolicy
+from lerobot_policy_simvla.checkpoint import load_config
 
 FIXTURES = Path(__file__).parent / "fixtures"
 FINE_TUNING_DOC = Path(__file__).parents[1] / "docs" / "fine_tuning.md"
@@ -118,8 +120,11 @@ def replay_eval(checkpoint: Path, root: Path, out: Path) -> dict:
     return json.loads((out / "replay_metrics.json").read_text())
 
 
-@pytest.mark.parametrize("robot", ROBOTS)
-def test_a_libero_checkpoint_fine_tunes_onto_another_robot(trained_checkpoint, robots, robot, tmp_path):
+@pytest.mark.parametrize(
+    "policy_type,robot", [("simvla", "so101"), ("simvla", "bimanual"), ("simvla2", "so101")]
+)
+def test_a_libero_checkpoint_fine_tunes_onto_another_robot(policy_type, robot, robots, request, tmp_path):
+    trained_checkpoint = request.getfixturevalue(TRAINED_CHECKPOINT[policy_type])
     cameras, dim, _ = ROBOTS[robot]
     chunk = {"so101": 10, "bimanual": 6}[robot]  # the bimanual run also shortens H (10 → 6)
     tuned, log = fine_tune(
@@ -155,10 +160,10 @@ def test_a_libero_checkpoint_fine_tunes_onto_another_robot(trained_checkpoint, r
         assert (new[:, :6] - old[:, :6]).abs().max() <= 1e-10
         assert (new[:, 6:508] - old[:, 10:]).abs().max() <= 1e-10
 
-    config = SimVLAConfig.from_pretrained(tuned)
-    assert config.cameras == [f"observation.images.{c}" for c in cameras]
+    config = load_config(tuned)
+    assert config.type == policy_type and config.cameras == [f"observation.images.{c}" for c in cameras]
     assert config.state_dim == config.action_dim == dim and config.chunk_size == chunk
-    policy = SimVLAPolicy.from_pretrained(tuned)  # strict
+    policy = get_policy_class(policy_type).from_pretrained(tuned)  # strict
     from lerobot.policies.factory import make_pre_post_processors
 
     pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(tuned))

@@ -84,6 +84,17 @@ def test_dcp_resume_continues_the_trajectory(sharded, tiny_smolvlm, tmp_path):
         assert all(a != pytest.approx(b, **FP32) for a, b in zip(meta["losses"], rank_fresh, strict=True))
 
 
+def test_simvla2_sharded_training_has_the_unsharded_losses(tiny_siglip, tiny_wordpiece, tmp_path):
+    """SimVLA 2.0: its SigLIP tower's layers and the head's blocks are the units, each rank holds its half,
+    and the losses are the unsharded run's (the random text embedding sharded with the root)."""
+    ranks = torchrun(tiny_siglip, tmp_path, f"--tokenizer={tiny_wordpiece}")
+    expected = fsdp2_probe.reference(str(tiny_siglip), STEPS, tokenizer=str(tiny_wordpiece))
+    for meta, rank_expected in zip(ranks, expected, strict=True):
+        assert meta["units"] == ["Block", "SiglipEncoderLayer"] and set(meta["wrapped"]) == set(meta["units"])
+        assert meta["shards"]["model.vlm.text_embedding.weight"]["placements"] == "(Shard(dim=0),)"
+        assert meta["losses"] == pytest.approx(rank_expected, **FP32)
+
+
 def test_the_prefix_cache_under_fsdp2(tiny_smolvlm, tmp_path):
     """prefix_cache=True runs the context through each block's prefix pass. FSDP2's hooks, which
     gather a unit's parameters, run on module calls only, so the head calls that pass through the block's

@@ -138,6 +138,35 @@ def test_reliability_doc_lists_every_case():
     import test_errors
 
     doc = (PACKAGE.parent / "docs" / "reliability.md").read_text()
-    tables = (test_errors.BATCH_CASES, test_errors.PROCESSOR_CASES, test_errors.CHECKPOINT_CASES)
+    tables = (
+        test_errors.BATCH_CASES,
+        test_errors.PROCESSOR_CASES,
+        test_errors.STATS_FILE_CASES,
+        test_errors.CHECKPOINT_CASES,
+    )
     missing = [case for table in tables for case in table if f"| {case} |" not in doc]
     assert not missing, f"docs/reliability.md lacks {missing}"
+
+
+def config_field_rows() -> list[str]:
+    """docs/reliability.md's config table, from the fields' own declarations (config_fields.knob)."""
+    import dataclasses
+
+    from lerobot_policy_simvla import SimVLAConfig
+
+    return [
+        f"| `{f.name}` | {f.metadata['accepts'].expected} |"
+        for f in dataclasses.fields(SimVLAConfig)
+        if "accepts" in f.metadata
+    ]
+
+
+def test_reliability_doc_gives_what_each_config_field_accepts_as_the_field_declares_it():
+    """The config table of docs/reliability.md is the fields' declarations, row for row: a new field, a
+    changed bound or a stale row fails here (the expected table is printed, to paste in)."""
+    doc = (PACKAGE.parent / "docs" / "reliability.md").read_text()
+    rows = [line for line in doc.splitlines() if line.startswith("| `") and line.count("|") == 3]
+    expected = config_field_rows()
+    assert [r for r in rows if r.split("`")[1] in {e.split("`")[1] for e in expected}] == expected, (
+        "docs/reliability.md's config table should be:\n" + "\n".join(expected)
+    )

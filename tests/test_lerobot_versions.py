@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import make_batch, make_config, run_cli, tiny_policy_flags, train_two_steps
+from conftest import make_batch, make_config, run_cli, tiny_policy_flags, tiny_policy_of, train_two_steps
 from lerobot.policies.pretrained import PreTrainedPolicy
 
 from lerobot_policy_simvla import SimVLAPolicy, compat
@@ -104,7 +104,7 @@ def lerobot_contract() -> dict[str, bool]:
     if ON_MAIN:
         from lerobot.distributed import factory
 
-        c["set_fsdp_wrap_modules reads _fsdp_wrap_modules from the class (SimVLAPolicy.__init__)"] = (
+        c["set_fsdp_wrap_modules reads _fsdp_wrap_modules from the class (compat.class_with_wrap_units)"] = (
             'getattr(type(policy), "_fsdp_wrap_modules"' in inspect.getsource(factory.set_fsdp_wrap_modules)
         )
         c["PreTrainedPolicy._action_queue_attrs names _action_queue (drop_queued_actions)"] = (
@@ -177,15 +177,16 @@ def test_building_a_policy_wraps_mains_card_function_once(tiny_smolvlm):
     SimVLAPolicy(make_config(tiny_smolvlm))
     card = train_utils.generate_model_card
     assert card._adds_simvla_section and not hasattr(card.__wrapped__, "__wrapped__")
-    compat.install_lerobot_patches()
+    SimVLAPolicy(make_config(tiny_smolvlm))  # a second policy: nothing more is wrapped
     assert train_utils.generate_model_card is card
 
 
-def test_a_policy_makes_lerobot_read_the_action_chunk_by_column_with_the_same_items(
+def test_a_policy_makes_lerobot_read_its_own_action_chunks_by_column_with_the_same_items(
     tiny_dataset, tiny_smolvlm, monkeypatch
 ):
-    """compat.read_delta_frames_by_column (lerobot #4392): after a policy is built, a sample of an image
-    dataset equals LeRobot's own, and its action chunk's frames no longer decode their camera images."""
+    """compat.read_delta_frames_by_column (lerobot #4392): once a policy is built with a dataset's metadata
+    (as lerobot-train builds it), a sample of that image dataset equals LeRobot's own, and its action chunk's
+    frames no longer decode their camera images; another dataset in the process keeps LeRobot's query."""
     from lerobot.datasets import io_utils
     from lerobot.datasets.dataset_reader import DatasetReader
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -195,39 +196,97 @@ def test_a_policy_makes_lerobot_read_the_action_chunk_by_column_with_the_same_it
     monkeypatch.setattr(io_utils, "pil_to_chw_tensor", lambda img: decoded.append(1) or decode(img))
     monkeypatch.setattr(DatasetReader, "_query_hf_dataset", compat.LEROBOTS_DELTA_QUERY)  # LeRobot's own
     chunk = {"action": [i / 10 for i in range(10)]}
-    dataset = LeRobotDataset("local/tiny", root=tiny_dataset, delta_timestamps=chunk)
+    ours_dataset, other = (
+        LeRobotDataset("local/tiny", root=tiny_dataset, delta_timestamps=chunk) for _ in "ab"
+    )
 
-    def items_and_decodes():
+    def items_and_decodes(dataset):
         decoded.clear()
         items = [dataset[i] for i in (0, 3, 7)]
         return items, len(decoded)
 
-    theirs, their_decodes = items_and_decodes()
-    SimVLAPolicy(make_config(tiny_smolvlm))
-    ours, our_decodes = items_and_decodes()
+    theirs, their_decodes = items_and_decodes(ours_dataset)
+    SimVLAPolicy(make_config(tiny_smolvlm), dataset_meta=ours_dataset.meta)
+    ours, our_decodes = items_and_decodes(ours_dataset)
     assert (their_decodes, our_decodes) == (3 * 2 * 11, 3 * 2)  # 2 cameras: of 1 + 10 frames, then of 1
+    assert items_and_decodes(other)[1] == 3 * 2 * 11  # not trained by this plugin: LeRobot's query
     for a, b in zip(theirs, ours, strict=True):
         assert a.keys() == b.keys()
         for key in a:
             assert torch.equal(a[key], b[key]) if isinstance(a[key], torch.Tensor) else a[key] == b[key], key
 
 
+def test_every_lerobot_workaround_is_in_compat_with_what_retires_it():
+    """compat.WORKAROUNDS names each workaround defined in compat.py, with the LeRobot behaviour it meets and
+    the condition that retires it; no other module reads the command line, replaces a LeRobot name, or
+    guards attribute writes (what a workaround looks like), so a new one elsewhere fails here."""
+    import ast
+
+    package = Path(compat.__file__).parent
+    for name, (meets, retires) in compat.WORKAROUNDS.items():
+        assert meets and retires, name
+        assert re.search(rf"\b{name}\b", (package / "compat.py").read_text()), name
+    assert "_action_queue" in inspect.getsource(SimVLAPolicy.reset)  # the load-bearing name in use
+    found = []
+    for file in sorted(package.rglob("*.py")):
+        if file.name == "compat.py":
+            continue
+        tree = ast.parse(file.read_text())
+        lerobot_names = {
+            alias.asname or alias.name
+            for node in ast.walk(tree)
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("lerobot")
+            for alias in node.names
+        }
+        for node in ast.walk(tree):
+            where = f"{file.relative_to(package)}:{getattr(node, 'lineno', 0)}"
+            if isinstance(node, ast.Attribute) and node.attr in ("parse_arg", "argv", "get_path_arg"):
+                found.append(f"{where} reads the command line ({node.attr})")
+            if isinstance(node, ast.FunctionDef) and node.name == "__setattr__":
+                found.append(f"{where} guards attribute writes")
+            if isinstance(node, ast.Assign | ast.AugAssign):
+                targets = node.targets if isinstance(node, ast.Assign) else [node.target]
+                for t in targets:
+                    root = t
+                    while isinstance(root, ast.Attribute):
+                        root = root.value
+                    if t is not root and isinstance(root, ast.Name) and root.id in lerobot_names:
+                        found.append(f"{where} replaces a LeRobot name ({ast.unparse(t)})")
+    assert not found, "LeRobot workarounds outside compat.py:\n  " + "\n  ".join(found)
+
+
 # --- FSDP2 wrap units, vlm/ with every save, the VLM of a DCP resume -------------------------------------
-@pytest.mark.parametrize("backbone", ["tiny_smolvlm", "tiny_florence2"])
+@pytest.mark.parametrize("backbone", ["tiny_smolvlm", "tiny_florence2", "tiny_siglip"])
 def test_fsdp_wrap_units_name_layers_the_model_has_on_each_backbone(backbone, request):
     """LeRobot main reads `_fsdp_wrap_modules` from the class and accelerate raises on a name the model
-    does not contain: the list is built from the backbone the policy loaded."""
+    does not contain: the list is built from the backbone the policy loaded (SigLIP: SimVLA 2.0's)."""
     from accelerate.utils.dataclasses import get_module_class_from_name
 
-    policy = SimVLAPolicy(make_config(request.getfixturevalue(backbone)))
+    if backbone == "tiny_siglip":
+        policy = tiny_policy_of("simvla2", request)
+    else:
+        policy = SimVLAPolicy(make_config(request.getfixturevalue(backbone)))
     units = type(policy)._fsdp_wrap_modules
     expected = {
         "tiny_smolvlm": ["Block", "Idefics3EncoderLayer", "LlamaDecoderLayer"],
         "tiny_florence2": ["BartEncoderLayer", "Block", "Florence2VisionBlock"],
+        "tiny_siglip": ["Block", "SiglipEncoderLayer"],
     }[backbone]
     assert units == expected
     for name in units:
         assert get_module_class_from_name(policy, name) is not None, name
+
+
+def test_two_policies_with_different_backbones_keep_their_own_wrap_units(tiny_smolvlm, tiny_florence2):
+    """LeRobot main reads `_fsdp_wrap_modules` from type(policy): each backbone's policy has a class of its
+    own (compat.class_with_wrap_units), so building a second policy does not change the first one's units."""
+    smol = SimVLAPolicy(make_config(tiny_smolvlm))
+    florence = SimVLAPolicy(make_config(tiny_florence2))
+    assert "LlamaDecoderLayer" in type(smol)._fsdp_wrap_modules
+    assert "BartEncoderLayer" in type(florence)._fsdp_wrap_modules
+    assert isinstance(smol, SimVLAPolicy) and type(smol).__name__ == "SimVLAPolicy"
+    assert type(SimVLAPolicy(make_config(tiny_smolvlm))) is type(smol)  # one class per set of units
+    assert "_fsdp_wrap_modules" not in vars(SimVLAPolicy)  # the registered class itself is never written
 
 
 def test_every_save_of_the_config_writes_vlm(tiny_smolvlm, tmp_path):

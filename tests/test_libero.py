@@ -342,6 +342,13 @@ def test_converted_authors_checkpoint_runs_in_lerobot_eval(sandbox, tiny_smolvlm
     assert set(overall) >= EVAL_INFO_FIELDS and overall["n_episodes"] == 1
 
 
+def test_simvla2_trained_by_lerobot_train_runs_in_lerobot_eval(sandbox, trained_simvla2_checkpoint, tmp_path):
+    """`--policy.type=simvla2` from lerobot-train (tiny SigLIP and WordPiece) in `--env.type=libero`."""
+    one_short_episode(trained_simvla2_checkpoint, tmp_path / "eval")
+    overall = json.loads((tmp_path / "eval" / "eval_info.json").read_text())["overall"]
+    assert set(overall) >= EVAL_INFO_FIELDS and overall["n_episodes"] == 1
+
+
 def test_quickstart_stages_at_ci_size(sandbox, tmp_path):
     """The README's main job, shrunk: record 1 demo, train 10 steps, evaluate 1 short episode."""
     out = tmp_path / "qs"

@@ -14,6 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "lerobot_policy_simvla"
 SETUPTOOLS = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
 NAMES = ["galaxea_r1lite", "google_robot", "libero", "widowx"]
+NAMES = sorted(NAMES + [f"simvla2_{n}" for n in ["calvin", "google_robot", "libero", "widowx"]])  # + SimVLA 2
 
 
 def test_pyproject_lists_every_package_folder():
@@ -31,12 +32,12 @@ def test_pyproject_lists_every_package_folder():
 def test_the_presets_have_one_home():
     assert presets.PRESETS_DIR == ROOT / "configs"  # a checkout reads configs/ itself
     assert presets.names() == NAMES
-    assert sorted(p.name for p in (ROOT / "configs").iterdir()) == ["README.md"] + [
-        f"simvla_{n}.json" for n in NAMES
-    ]
-    assert not list(PACKAGE.rglob("simvla_*.json")), "a second copy of a preset inside the package folder"
+    files = [f"{n}.json" if n.startswith("simvla2_") else f"simvla_{n}.json" for n in NAMES]
+    assert sorted(p.name for p in (ROOT / "configs").iterdir()) == ["README.md"] + sorted(files)
+    assert not list(PACKAGE.rglob("simvla*_*.json")), "a second copy of a preset inside the package folder"
     for name in NAMES:
-        assert json.loads(presets.preset_path(name).read_text())["policy"]["type"] == "simvla"
+        kind = "simvla2" if name.startswith("simvla2_") else "simvla"
+        assert json.loads(presets.preset_path(name).read_text())["policy"]["type"] == kind
 
 
 def test_simvla_preset_lists_and_prints_paths(capsys):

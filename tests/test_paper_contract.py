@@ -6,6 +6,10 @@ the number of Euler steps taken, the processors' modes. Changing a default witho
 fails here, and so does a default that is read wrongly where it is used.
 """
 
+import dataclasses
+import re
+
+import pytest
 import torch
 from conftest import make_batch, make_config
 from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature
@@ -15,69 +19,76 @@ from lerobot_policy_simvla.action_head import Block
 from lerobot_policy_simvla.modeling_simvla import head_from_config
 from lerobot_policy_simvla.vlm import image_stats, views_to_pixels
 
-# field: (paper default, source: §/Table of the paper, or "authors" where only their code says it)
+# field: its paper default. Where each comes from is declared once, in the field (config_fields.knob),
+# and read from there: a paper knob without a pin here, or a pin of a field that is no paper knob, fails.
 DEFAULTS = {
-    "chunk_size": (10, "Table 6 default, Table 7 LIBERO H"),
-    "n_action_steps": (5, "§3.3 receding horizon; authors: 5 of 10 on LIBERO"),
-    "vlm_model_name": ("HuggingFaceTB/SmolVLM-500M-Instruct", "Table 6 default backbone"),
-    "freeze_vlm": (False, "§3.1: the VLM is fine-tuned"),
-    "image_size": (384, "authors: 36 tokens per view"),
-    "image_mean": ((0.485, 0.456, 0.406), "authors: ImageNet statistics"),
-    "image_std": ((0.229, 0.224, 0.225), "authors: ImageNet statistics"),
-    "resize_interpolation": ("bilinear", "FIX: one mode for train and eval"),
-    "authors_resize_via": (None, "FIX: one resize (the converter sets the authors' 224)"),
-    "tokenizer_max_length": (50, "authors"),
-    "mask_padding": (True, "FIX: the authors attend to pads"),
-    "head_size": ("large", "Table 6 default (1024, 24, 16)"),
-    "head_hidden_size": (1024, "Table 6 large head"),
-    "head_depth": (24, "Table 6 large head"),
-    "head_num_heads": (16, "Table 6 large head"),
-    "head_mlp_ratio": (4.0, "authors"),
-    "head_dropout": (0.1, "authors"),
-    "head_time_dim": (32, "authors"),
-    "head_max_len": (512, "authors"),
-    "conditioning": ("concat", "Table 6 default, §3.2"),
-    "prefix_cache": (False, "§3.2: pure self-attention over all tokens"),
-    "num_inference_steps": (10, "authors; §3.1 a few Euler steps"),
-    "time_beta_alpha": (1.5, "authors (π0): t ~ Beta(1.5, 1)"),
-    "time_min": (0.001, "authors: t·0.999 + 0.001"),
-    "action_target_offset": (0, "FIX: the authors shift targets by 1"),
-    "normalization_eps": (1e-8, "LeRobot's (authors 1e-6, set by the converter)"),
-    "optimizer_lr": (2e-4, "Table 6, Table 7"),
-    "vlm_lr_multiplier": (0.1, "Table 6, Table 7"),
-    "optimizer_betas": ((0.9, 0.95), "Table 7"),
-    "optimizer_eps": (1e-8, "authors"),
-    "optimizer_weight_decay": (0.0, "Table 7"),
-    "optimizer_grad_clip_norm": (1.0, "authors"),
-    "scheduler": ("none", "Table 6, Table 7"),
-    "scheduler_warmup_steps": (0, "Table 6, Table 7"),
-    "scheduler_decay_steps": (150_000, "Table 7 training steps (used by the cosine ablation only)"),
-    "scheduler_decay_lr": (0.0, "cosine ablation: decays to 0"),
-    "vlm_freeze_steps": (0, "Table 7: no warm-up (the authors' code has an optional 1000)"),
-    "dtype": ("auto", "Table 7's bf16 where the device computes it natively, fp32 elsewhere"),
-    # the fast paths are opt-in: the plain path is the reference the paper's numbers come from
-    "inference_bf16": (False, "fp32 at serving, as the authors"),
-    "compile_model": (False, "plain eager head"),
-    "empty_cameras": (0, "LeRobot's (SmolVLA, pi0): every camera present"),
-    "rtc_config": (None, "plain receding horizon; lerobot-rollout --inference.type=rtc sets it"),
-    "cuda_graph": (False, "plain eager head"),
-    "gradient_checkpointing": (False, "plain backward"),
-    "optimizer_fused": (False, "torch's default AdamW kernel"),
+    "chunk_size": 10,
+    "n_action_steps": 5,
+    "vlm_model_name": "HuggingFaceTB/SmolVLM-500M-Instruct",
+    "freeze_vlm": False,
+    "image_size": 384,
+    "image_mean": (0.485, 0.456, 0.406),
+    "image_std": (0.229, 0.224, 0.225),
+    "resize_interpolation": "bilinear",
+    "authors_resize_via": None,
+    "tokenizer_max_length": 50,
+    "tokenizer_padding_side": "right",
+    "mask_padding": True,
+    "head_size": "large",
+    "head_mlp_ratio": 4.0,
+    "head_dropout": 0.1,
+    "head_time_dim": 32,
+    "head_max_len": 512,
+    "conditioning": "concat",
+    "num_inference_steps": 10,
+    "time_beta_alpha": 1.5,
+    "time_min": 0.001,
+    "action_target_offset": 0,
+    "normalization_eps": 1e-8,
+    "normalization_mapping": {
+        "VISUAL": NormalizationMode.IDENTITY,
+        "STATE": NormalizationMode.MEAN_STD,
+        "ACTION": NormalizationMode.MEAN_STD,
+    },
+    "optimizer_lr": 2e-4,
+    "vlm_lr_multiplier": 0.1,
+    "optimizer_betas": (0.9, 0.95),
+    "optimizer_eps": 1e-8,
+    "optimizer_weight_decay": 0.0,
+    "optimizer_grad_clip_norm": 1.0,
+    "scheduler": "none",
+    "scheduler_warmup_steps": 0,
+    "scheduler_decay_steps": 150_000,
+    "scheduler_decay_lr": 0.0,
+    "vlm_freeze_steps": 0,
+    "dtype": "auto",
 }
-NORMALIZATION = {
-    "VISUAL": NormalizationMode.IDENTITY,
-    "STATE": NormalizationMode.MEAN_STD,
-    "ACTION": NormalizationMode.MEAN_STD,
-}  # Table 6: action/state normalization on (per dimension)
+# off by default, the fast paths and the other settings: the plain path is the one of the paper's numbers
+OFF_BY_DEFAULT = [
+    "prefix_cache",
+    "inference_bf16",
+    "compile_model",
+    "cuda_graph",
+    "gradient_checkpointing",
+    "optimizer_fused",
+    "rtc_config",
+    "empty_cameras",
+    "head_hidden_size",
+    "head_depth",
+    "head_num_heads",
+]
+NORMALIZATION = DEFAULTS["normalization_mapping"]  # Table 6: action/state normalization on (per dimension)
 
 
 def test_every_default_is_the_papers():
     config = SimVLAConfig()
-    for field, (default, source) in DEFAULTS.items():
+    sources = {f.name: f.metadata["source"] for f in dataclasses.fields(config) if "source" in f.metadata}
+    assert sources.keys() == DEFAULTS.keys(), "a paper knob without its pin, or a pin of no paper knob"
+    for field, default in DEFAULTS.items():
         assert getattr(config, field) == default, (
-            f"{field}: {getattr(config, field)!r} != {default!r} ({source})"
+            f"{field}: {getattr(config, field)!r} != {default!r} ({sources[field]})"
         )
-    assert config.normalization_mapping == NORMALIZATION
+    assert not any(getattr(config, field) for field in OFF_BY_DEFAULT)
     assert config.n_obs_steps == 1  # §3.1: one observation o_t
 
 
@@ -95,8 +106,8 @@ def test_the_preset_builds_the_large_head_of_table_6():
     assert len(head.blocks) == 24 and head.blocks[0].attn.num_heads == 16
     assert head.blocks[0].mlp.fc1.out_features == 4 * 1024 and head.pos_emb.shape == (1, 512, 1024)
     assert head.action_encoder.in_features == 7 + 8 + 32  # [x_t | proprio | 32-d time embedding]
-    small = SimVLAConfig(head_size="small")
-    assert (small.head_hidden_size, small.head_depth, small.head_num_heads) == (768, 12, 12)
+    assert SimVLAConfig(head_size="small").head_dims == (768, 12, 12)
+    assert SimVLAConfig(head_size="small", head_depth=2).head_dims == (768, 2, 12)  # an override wins
 
 
 def policy_with_defaults(vlm_dir):
@@ -207,3 +218,26 @@ def test_processors_built_from_the_defaults(tiny_smolvlm):
     normalizer, unnormalizer = pre.steps[-1], post.steps[0]
     assert normalizer.norm_map == NORMALIZATION and unnormalizer.norm_map == NORMALIZATION
     assert normalizer.eps == unnormalizer.eps == 1e-8
+
+
+def own_fields() -> list[dataclasses.Field]:
+    """SimVLAConfig's fields, not LeRobot's base config's nor the old names kept for old checkpoints."""
+    from lerobot.configs import PreTrainedConfig
+
+    from lerobot_policy_simvla.compat import OldFieldNames
+
+    inherited = {f.name for cls in (PreTrainedConfig, OldFieldNames) for f in dataclasses.fields(cls)}
+    return [f for f in dataclasses.fields(SimVLAConfig) if f.name not in inherited]
+
+
+def test_every_field_declares_what_it_accepts_and_why_it_is_there():
+    """One place per field (config_fields.knob / setting): what it accepts, and its paper source or
+    the reason for a field that is no paper knob. check_config refuses a value of the wrong kind for each."""
+    for f in own_fields():
+        assert "accepts" in f.metadata, f"{f.name} declares no bound or choice"
+        assert ("source" in f.metadata) != ("why" in f.metadata), f"{f.name}: a paper source or a reason"
+        with pytest.raises(
+            ValueError,
+            match=rf"^{f.name}=.* is invalid: expected {re.escape(f.metadata['accepts'].expected)}",
+        ):
+            SimVLAConfig(**{f.name: object()})

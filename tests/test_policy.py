@@ -103,6 +103,23 @@ def test_save_and_from_pretrained_give_identical_actions(policy, tmp_path, tiny_
     assert not loaded.training
 
 
+def test_a_checkpoint_pads_its_instructions_on_the_side_it_trained_with(saved_policy_dir, tmp_path):
+    """The tokenizer is held to the config's tokenizer_padding_side (default right, the authors'), whatever
+    the checkpoint's vlm/tokenizer_config.json says: edited to left padding, it predicts the same actions."""
+    import json
+    import shutil
+
+    edited = tmp_path / "left"
+    shutil.copytree(saved_policy_dir, edited)
+    file = edited / "vlm" / "tokenizer_config.json"
+    file.write_text(json.dumps(json.loads(file.read_text()) | {"padding_side": "left"}))
+    original, loaded = SimVLAPolicy.from_pretrained(saved_policy_dir), SimVLAPolicy.from_pretrained(edited)
+    batch, noise = make_batch(), torch.randn(2, 10, 7)
+    a, b = original.predict_action_chunk(batch, noise=noise), loaded.predict_action_chunk(batch, noise=noise)
+    assert torch.equal(a, b), f"the left-padded tokenizer file changed the actions by {(a - b).abs().max()}"
+    assert loaded.config.tokenizer_padding_side == loaded.instruction_tokens.tokenizer.padding_side == "right"
+
+
 def test_pretrained_vlm_weights_are_loaded(tiny_smolvlm):
     from transformers import AutoModel
 

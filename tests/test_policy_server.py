@@ -12,13 +12,13 @@ import grpc
 import numpy as np
 import pytest
 import torch
-from conftest import BIN, make_config
+from conftest import BIN, tiny_policy_of
 from lerobot.async_inference.helpers import RemotePolicyConfig, TimedObservation
 from lerobot.transport import services_pb2, services_pb2_grpc
 from lerobot.transport.utils import send_bytes_in_chunks
 from lerobot.utils.feature_utils import hw_to_dataset_features
 
-from lerobot_policy_simvla import SimVLAPolicy, make_simvla_pre_post_processors
+from lerobot_policy_simvla import make_simvla_pre_post_processors
 
 ACTION_MEAN, ACTION_STD = 100.0, 0.01  # unnormalised actions land near 100: the server ran the postprocessor
 STATS = {
@@ -29,14 +29,15 @@ JOINTS = [f"s{i}" for i in range(8)]  # the checkpoint's 8-d state, as a robot's
 CAMERA = (48, 64, 3)  # the robot's resolution; the server resizes to the checkpoint's 32×32
 
 
-@pytest.fixture(scope="module")
-def checkpoint(tiny_smolvlm, tmp_path_factory):
+@pytest.fixture(scope="module", params=["simvla", "simvla2"])
+def checkpoint(request, tmp_path_factory):
+    """(policy type, checkpoint dir) of a tiny policy of each type the server admits."""
     path = tmp_path_factory.mktemp("server_ckpt") / "pretrained_model"
-    policy = SimVLAPolicy(make_config(tiny_smolvlm)).eval()
+    policy = tiny_policy_of(request.param, request).eval()
     policy.save_pretrained(path)
     for pipeline in make_simvla_pre_post_processors(policy.config, STATS):
         pipeline.save_pretrained(path)
-    return path
+    return request.param, path
 
 
 def free_port() -> int:
@@ -77,6 +78,7 @@ def policy_setup(policy_type: str, path, actions_per_chunk: int) -> services_pb2
 
 @pytest.mark.timeout(300)
 def test_policy_server_serves_simvla_chunks(checkpoint, tmp_path):
+    policy_type, checkpoint = checkpoint
     port, log = free_port(), tmp_path / "server.log"
     with log.open("w") as out:
         proc = subprocess.Popen(
@@ -94,13 +96,13 @@ def test_policy_server_serves_simvla_chunks(checkpoint, tmp_path):
         stub = services_pb2_grpc.AsyncInferenceStub(channel)
         stub.Ready(services_pb2.Empty(), timeout=30)
 
-        # LeRobot's own refusal is untouched, and its list of supported policies now names simvla
+        # LeRobot's own refusal is untouched, and its list of supported policies now names both types
         with pytest.raises(grpc.RpcError) as refused:
             stub.SendPolicyInstructions(policy_setup("no_such_policy", checkpoint, 5), timeout=30)
         assert "Policy type no_such_policy not supported" in refused.value.details()
-        assert "'simvla'" in refused.value.details()
+        assert "'simvla'" in refused.value.details() and "'simvla2'" in refused.value.details()
 
-        stub.SendPolicyInstructions(policy_setup("simvla", checkpoint, 5), timeout=120)
+        stub.SendPolicyInstructions(policy_setup(policy_type, checkpoint, 5), timeout=120)
         send_observation(stub, robot_observation(timestep=3, rng=np.random.default_rng(0)))
         reply = stub.GetActions(services_pb2.Empty(), timeout=60)
         assert reply.data, f"the server returned no actions:\n{log.read_text()[-4000:]}"

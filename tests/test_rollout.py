@@ -13,10 +13,10 @@ from pathlib import Path
 import lerobot_robot_simvla_fake as fake  # benchmarks/, on sys.path by pyproject's pytest `pythonpath`
 import pytest
 import torch
-from conftest import BIN, make_config
+from conftest import BIN, tiny_policy_of
 from lerobot.policies.pretrained import PreTrainedPolicy
 
-from lerobot_policy_simvla import SimVLAPolicy, make_simvla_pre_post_processors
+from lerobot_policy_simvla import make_simvla_pre_post_processors
 
 # the fake robot's folder on PYTHONPATH: lerobot-rollout finds the plugin by the dist-info there
 PLUGIN_PATH = Path(fake.__file__).resolve().parents[1]
@@ -24,16 +24,21 @@ FPS, DURATION = 20, 3.0  # 60 control ticks
 BOUND_S = 150  # the whole lerobot-rollout process, imports and policy loading included
 ACTION_MEAN, ACTION_STD = 1.0, 0.01  # delivered actions land near 1.0: rollout ran the postprocessor
 EXECUTION_HORIZON = 8
+BOTH_TYPES = pytest.mark.parametrize("robot_checkpoint", ["simvla", "simvla2"], indirect=True)
 
 
 @pytest.fixture(scope="module")
-def robot_checkpoint(tiny_smolvlm, tmp_path_factory):
-    """A SimVLA whose input/output features are what lerobot-rollout derives from simvla_fake."""
+def robot_checkpoint(request, tmp_path_factory):
+    """A SimVLA (or, with the parameter "simvla2", a SimVLA 2.0) whose input/output features are what
+    lerobot-rollout derives from simvla_fake."""
     tmp = tmp_path_factory.mktemp("rollout_ckpt")
     robot = fake.SimVLAFakeRobot(fake.SimVLAFakeRobotConfig(calibration_dir=tmp / "calibration"))
     inputs, outputs = fake.policy_features(robot)
     action_dim = len(robot.action_features)
-    config = make_config(tiny_smolvlm, input_features=inputs, output_features=outputs)
+    torch.manual_seed(0)
+    policy_type = getattr(request, "param", "simvla")
+    policy = tiny_policy_of(policy_type, request, input_features=inputs, output_features=outputs).eval()
+    config = policy.config
     assert config.input_features["observation.images.front"].shape == (3, 48, 64)
     assert config.input_features["observation.state"].shape == (8,) and action_dim == 8
     stats = {
@@ -43,8 +48,6 @@ def robot_checkpoint(tiny_smolvlm, tmp_path_factory):
             "std": torch.full((action_dim,), ACTION_STD),
         },
     }
-    torch.manual_seed(0)
-    policy = SimVLAPolicy(config).eval()
     path = tmp / "pretrained_model"
     policy.save_pretrained(path)
     for pipeline in make_simvla_pre_post_processors(policy.config, stats):
@@ -107,6 +110,7 @@ def check_actions(actions: list[dict], keys: list[str], log: str) -> None:
 
 
 @pytest.mark.timeout(300)
+@BOTH_TYPES
 def test_rollout_sync(robot_checkpoint, tmp_path):
     checkpoint, keys, config = robot_checkpoint
     actions, chunks, log = run_rollout(checkpoint, tmp_path, "--inference.type=sync")
@@ -119,6 +123,7 @@ def test_rollout_sync(robot_checkpoint, tmp_path):
 
 
 @pytest.mark.timeout(300)
+@BOTH_TYPES
 def test_rollout_rtc(robot_checkpoint, tmp_path):
     checkpoint, keys, config = robot_checkpoint
     actions, chunks, log = run_rollout(

@@ -194,7 +194,7 @@ def test_table7_presets_parse_as_lerobot_train_reads_them(preset, repo_id, camer
     cfg.validate()
     policy = cfg.policy
     assert cfg.dataset.repo_id == repo_id and cfg.batch_size == 80 and cfg.steps == steps  # 80 x 4 GPUs = 320
-    assert (policy.head_hidden_size, policy.head_depth, policy.head_num_heads) == (1024, 24, 16)  # large
+    assert policy.head_dims == (1024, 24, 16)  # large
     assert policy.chunk_size == 30 and policy.camera_keys == [camera] and policy.image_size == 384
     assert policy.vlm_lr_multiplier == 0.1 and policy.dtype == "bfloat16"
     assert cfg.optimizer.type == "adamw" and cfg.optimizer.lr == 1e-4 and cfg.optimizer.weight_decay == 0.0
@@ -398,3 +398,43 @@ def test_train_on_bridge_schema_and_lerobot_eval(simpler, tiny_smolvlm, tmp_path
         frames = sum(1 for _ in video.decode(video=0))
     # lerobot-eval writes the frames up to the first done step (its 0-based index + 1): done at step 60
     assert frames == TASK_STEPS[CARROT]
+
+
+def test_simvla2_trained_by_lerobot_train_runs_one_widowx_episode(
+    simpler, tiny_siglip, tiny_wordpiece, tmp_path
+):
+    """SimVLA 2.0's WidowX preset (tiny tower, tokenizer and head) through lerobot-train, then one episode."""
+    from conftest import tiny_simvla2_flags
+
+    dataset = write_bridge_dataset(tmp_path / "bridge")
+    ckpt = train_two_steps(
+        tmp_path / "run",
+        f"--config_path={preset_path('simvla2_widowx')}",
+        "--dataset.repo_id=local/bridge_tiny",
+        f"--dataset.root={dataset}",
+        *tiny_simvla2_flags(tiny_siglip, tiny_wordpiece)[1:],  # the preset gives the type
+    )
+    assert json.loads((ckpt / "config.json").read_text())["type"] == "simvla2"
+    out = tmp_path / "eval"
+    run_cli(
+        "lerobot-eval",
+        f"--policy.path={ckpt}",
+        "--env.type=simpler_widowx",
+        f"--env.task={CARROT}",
+        "--env.episode_length=10",
+        "--eval.n_episodes=1",
+        "--eval.batch_size=1",
+        f"--output_dir={out}",
+        env={"MS_ASSET_DIR": str(simpler)},
+    )
+    assert json.loads((out / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
+
+
+def test_an_absolute_pose_checkpoint_is_refused(tmp_path, monkeypatch):
+    """A converted SimVLA 2.0 Bridge (or Fractal) checkpoint predicts poses: refused before any scene."""
+    (tmp_path / "config.json").write_text(json.dumps({"type": "simvla2", "absolute_pose_actions": True}))
+    monkeypatch.setattr(
+        sys, "argv", ["lerobot-eval", f"--policy.path={tmp_path}", "--env.type=simpler_widowx"]
+    )
+    with pytest.raises(ValueError, match="predicts end-effector poses"):
+        SimplerWidowXEnvConfig().create_envs(1)

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import torch
 from conftest import BIN, make_batch, run_cli, tiny_policy_flags, write_dataset
+from test_precision import probed_training
 
 from lerobot_policy_simvla import SimVLAPolicy
 
@@ -98,6 +99,30 @@ def test_killed_run_resumes_on_the_same_loss_trajectory(tiny_dataset, tiny_smolv
     after = losses(resumed.stdout + resumed.stderr)
     assert min(after) == killed_at + 1 and max(after) == steps
     assert after == {s: reference[s] for s in after}  # same data order, noise, t and dropout per step
+
+
+def test_each_seed_draws_its_own_training_noise(tiny_dataset, tiny_smolvlm, tmp_path):
+    """lerobot-train seeds torch with --seed before it builds the policy; with the default train_seed=None
+    the training stream follows that seed: --seed=1 twice draws the same noise, flow time and dropout per
+    pass, --seed=2 others. The run's seed is recorded in its train_config.json, and config.json keeps
+    train_seed=None, so a resume (which seeds torch again with the recorded seed) continues the stream and a
+    fine-tune from the checkpoint, a new run, follows its own --seed. The precision probe reads the RNG state
+    each training loss starts from."""
+
+    def run(name: str, seed: int) -> tuple[list[str], int, int | None]:
+        (tmp_path / name).mkdir()
+        probed_training(tmp_path / name, tiny_dataset, tiny_smolvlm, f"--seed={seed}")
+        streams = [json.loads(line)["rng"] for line in (tmp_path / name / "precision.jsonl").open()]
+        ckpt = tmp_path / name / "run" / "checkpoints" / "last" / "pretrained_model"
+        recorded = json.loads((ckpt / "train_config.json").read_text())["seed"]
+        return streams, recorded, json.loads((ckpt / "config.json").read_text())["train_seed"]
+
+    one, again, two = run("one", 1), run("again", 1), run("two", 2)
+    assert len(set(one[0])) == 2, one[0]  # each pass its own stream
+    assert one[0] == again[0], "the same --seed must draw the same training noise"
+    assert not set(one[0]) & set(two[0]), f"--seed=1 and --seed=2 drew the same training noise: {one[0]}"
+    assert (one[1], again[1], two[1]) == (1, 1, 2)  # the seed each run used, in its train_config.json
+    assert one[2] is None and two[2] is None, "config.json must keep train_seed=None"
 
 
 def test_overfits_a_handful_of_frames(tiny_smolvlm, tmp_path):

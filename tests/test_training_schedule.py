@@ -79,11 +79,24 @@ def test_a_step_is_seeded_by_its_count_alone_and_leaves_the_global_rng_as_it_was
     resumed.training_forward_passes.fill_(2)  # a run resumed after 2 steps, whatever the global RNG says
     torch.manual_seed(999)
     assert draws(resumed, 2) == whole[2:]
-    unseeded = ToyPolicy(train_seed=None)  # the global RNG, as LeRobot's --seed seeds it
+    unseeded = ToyPolicy()
+    unseeded.schedule.seed = None  # the global RNG, for a caller that seeds it (tests/fsdp2_probe.py)
     torch.manual_seed(5)
     first = draws(unseeded, 1)
     torch.manual_seed(5)
     assert first == [torch.rand(()).item()]
+
+
+def test_train_seed_none_takes_the_seed_torch_had_when_the_policy_was_built():
+    """lerobot-train seeds torch with --seed before it builds the policy (a resume with the run's own seed):
+    train_seed=None follows that seed, an int is used whatever torch was seeded with."""
+    torch.manual_seed(5)
+    follows = ToyPolicy(train_seed=None)
+    torch.manual_seed(6)  # after the build: not read
+    assert follows.schedule.seed == 5 and draws(follows, 3) == draws(ToyPolicy(train_seed=5), 3)
+    torch.manual_seed(7)
+    assert draws(ToyPolicy(train_seed=None), 3) != draws(ToyPolicy(train_seed=5), 3)
+    assert ToyPolicy(train_seed=3).schedule.seed == 3
 
 
 def test_the_count_is_read_from_its_tensor_once_and_again_after_a_load():

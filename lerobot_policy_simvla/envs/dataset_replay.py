@@ -298,9 +298,9 @@ class DatasetReplayEnvConfig(EnvConfig):
     def _metrics_file(self) -> Path | None:
         if self.metrics_path:
             return Path(self.metrics_path)
-        from lerobot.configs.parser import parse_arg
+        from ..compat import lerobot_cli_arg
 
-        output_dir = parse_arg("output_dir")
+        output_dir = lerobot_cli_arg("output_dir")
         if output_dir:
             return Path(output_dir) / METRICS_FILE
         logger.warning(

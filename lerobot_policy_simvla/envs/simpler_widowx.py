@@ -34,6 +34,7 @@ any-step success rate and `pc_success` the scored one.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import sys
@@ -68,6 +69,21 @@ ACTION_NAMES = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
 BRIDGE_DEFAULT_ROTATION = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
 # What ManiSkill3 needs under $MS_ASSET_DIR/data for these tasks (else it downloads them: internet).
 ASSET_SUBDIRS = ("robots/widowx", "tasks/bridge_v2_real2sim_dataset")
+
+
+def refuse_absolute_pose_policy() -> None:
+    """A converted SimVLA 2.0 Bridge or Fractal checkpoint (`absolute_pose_actions`) predicts end-effector
+    poses (their targets), which this env's delta controller would read as deltas: lerobot-eval's
+    `--policy.path` (a local checkpoint; LeRobot builds the env before the policy) is refused here."""
+    from ..compat import lerobot_cli_arg
+
+    config = Path(lerobot_cli_arg("policy.path") or "/nonexistent") / "config.json"
+    if config.is_file() and json.loads(config.read_text()).get("absolute_pose_actions"):
+        raise ValueError(
+            f"{config.parent} predicts end-effector poses (a converted SimVLA 2.0 Bridge or Fractal "
+            "checkpoint), but simpler_widowx takes delta actions: run it with the authors' own SimplerEnv "
+            "clients (evaluation/bridge/bridge_client.py of LUOyk1999/SimVLA2), not here"
+        )
 
 
 # --- rotations (numpy, batched over leading dims) ------------------------------------------------------
@@ -393,6 +409,7 @@ class SimplerWidowXEnvConfig(EnvConfig):
     ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
         """{task: {0: SyncVectorEnv of n_envs scenes}}. Always in this process: ManiSkill's CPU simulation
         holds one scene per env, and on a CPU the renderer shares the cores anyway."""
+        refuse_absolute_pose_policy()
         if "mani_skill" not in sys.modules:
             prepare_maniskill(self.asset_dir)  # fail here, with the install hint, before building anything
         if use_async_envs and n_envs > 1:

@@ -21,10 +21,10 @@ from lerobot.configs import FeatureType, PolicyFeature
 from safetensors.torch import load_file
 
 from ..checkpoint import resolve_checkpoint_dir
-from ..checks import check_weight_names
 from ..configuration_simvla import SimVLAConfig
 from ..modeling_simvla import SimVLAPolicy
-from ..processor_simvla import make_simvla_pre_post_processors
+from .conversion import head_fields, land_and_save, renamed
+from .convert_simvla2 import convert as convert_simvla2
 
 DEFAULT_VLM = "HuggingFaceTB/SmolVLM-500M-Instruct"
 # upstream prefix -> ours; every upstream key must match one of these or be listed in DROPPED
@@ -87,17 +87,13 @@ def upstream_config_to_ours(
         # the authors' model leaves the slots its image_mask marks empty out of the sequence (the cameras
         # fill the first slots), so these cameras alone are the views it saw
         camera_keys=list(cameras),
-        head_hidden_size=up["hidden_size"],
-        head_depth=up["depth"],
-        head_num_heads=up["num_heads"],
-        head_mlp_ratio=up.get("mlp_ratio", 4.0),
-        head_time_dim=up.get("dim_time", 32),
-        head_max_len=up.get("max_len_seq", 512),
+        **head_fields(up),
         chunk_size=up.get("num_actions", 10),
         image_size=up.get("image_size", 384),
         conditioning="concat",
         # the authors' preprocessing and inference (docs/paper_to_code.md)
         mask_padding=False,
+        tokenizer_padding_side="right",  # their processor pads right (padding="max_length", 50, truncation)
         normalization_eps=1e-6,
         num_inference_steps=10,
         n_action_steps=5,
@@ -105,22 +101,6 @@ def upstream_config_to_ours(
         authors_resize_via=224,  # their LIBERO client resizes to 224, their server to image_size
         action_target_offset=1,
     )
-
-
-def convert_state_dict(upstream: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    ours = {}
-    for key, tensor in upstream.items():
-        if key in DROPPED:
-            continue
-        for old, new in KEY_MAP:
-            if key.startswith(old):
-                ours[new + key[len(old) :]] = tensor
-                break
-        else:
-            raise ValueError(
-                f"upstream weight {key!r} has no place in our model; refusing a partial conversion"
-            )
-    return ours
 
 
 def parse_cameras(spec: str) -> list[str]:
@@ -179,40 +159,47 @@ def convert(
             "their camera mode; convert a single-view one with --cameras image"
         )
     policy = SimVLAPolicy(config)  # VLM architecture + tokenizer from `vlm`; weights come from the checkpoint
-    weights = convert_state_dict(load_file(src / "model.safetensors"))
-    weights["training_forward_passes"] = torch.zeros((), dtype=torch.long)
-    try:
-        missing, unexpected = policy.load_state_dict(weights, strict=False)
-    except RuntimeError as e:
-        raise ValueError(f"upstream weights do not fit the configured shapes: {e}") from e
-    check_weight_names(
-        missing, unexpected, str(src / "model.safetensors")
-    )  # every weight lands, every slot is filled
-    out = Path(out_dir)
-    policy.save_pretrained(out)
-    pre, post = make_simvla_pre_post_processors(config, stats)
-    pre.save_pretrained(out)
-    post.save_pretrained(out)
-    return out
+    weights = renamed(load_file(src / "model.safetensors"), KEY_MAP, DROPPED)
+    return land_and_save(policy, weights, src / "model.safetensors", stats, out_dir)
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(
-        description="Convert an authors' SimVLA LIBERO checkpoint for lerobot-eval."
+        description="Convert an authors' SimVLA LIBERO checkpoint, or a SimVLA 2.0 one, for lerobot-eval."
     )
     parser.add_argument("checkpoint", help="upstream checkpoint dir or hub id, e.g. YuankaiLuo/SimVLA-LIBERO")
     parser.add_argument(
         "--norm-stats",
-        required=True,
-        help="the authors' norm_stats/libero_norm.json, or the training dataset's meta/stats.json",
+        help="the authors' norm_stats/libero_norm.json, or the training dataset's meta/stats.json (SimVLA: "
+        "required; SimVLA 2.0: default, the norm_stats.json beside its model.safetensors)",
     )
     parser.add_argument(
         "--cameras",
-        help="cameras in view-slot order, e.g. 'image' (single view) or 'image,image2'; default: two views",
+        help="cameras in view-slot order, e.g. 'image' (single view) or 'image,image2' (SimVLA 2.0: any "
+        "camera keys; default from its action space)",
     )
     parser.add_argument("--out", required=True, help="output directory (a lerobot_policy_simvla checkpoint)")
     parser.add_argument("--vlm", default=DEFAULT_VLM, help="VLM config + tokenizer source (hub id or dir)")
+    parser.add_argument("--vision", help="SimVLA 2.0: the SigLIP tower's source in place of its config's")
+    parser.add_argument("--tokenizer", help="SimVLA 2.0: the tokenizer's source in place of its config's")
+    parser.add_argument(
+        "--text-mask", action="store_true", help="SimVLA 2.0: it was trained with TEXT_ATTN_MASK=1"
+    )
     args = parser.parse_args(argv)
+    src = resolve_checkpoint_dir(args.checkpoint)
+    if json.loads((src / "config.json").read_text()).get("model_type") == "simvla2":
+        if Path(args.out).resolve() == src.resolve():
+            raise ValueError(f"--out {args.out} is the authors' checkpoint itself: choose a new directory")
+        cameras = args.cameras and [
+            c if c.startswith("observation.") else f"observation.images.{c}" for c in args.cameras.split(",")
+        ]
+        out = convert_simvla2(
+            src, args.out, args.norm_stats, args.vision, args.tokenizer, cameras, args.text_mask
+        )
+        print(f"wrote {out} (type simvla2)")
+        return
+    if args.norm_stats is None:
+        parser.error("--norm-stats is required for a SimVLA checkpoint")
     out = convert(args.checkpoint, args.norm_stats, args.out, args.vlm, args.cameras)
     print(
         f"wrote {out}\nevaluate: lerobot-eval --policy.path={out} --env.type=libero --env.task=libero_spatial"

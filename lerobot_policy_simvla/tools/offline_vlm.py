@@ -9,8 +9,15 @@ with internet access none of this is needed.
 import argparse
 from pathlib import Path
 
-from tokenizers import AddedToken, Tokenizer, decoders, models, pre_tokenizers
-from transformers import Florence2Config, Idefics3Config, PreTrainedTokenizerFast, SmolVLMConfig
+from tokenizers import AddedToken, Tokenizer, decoders, models, normalizers, pre_tokenizers, processors
+from transformers import (
+    Florence2Config,
+    Idefics3Config,
+    PreTrainedTokenizerFast,
+    SiglipConfig,
+    SiglipVisionConfig,
+    SmolVLMConfig,
+)
 
 # SmolVLM-500M-Instruct (Idefics3): SigLIP-B/16 vision, pixel-shuffle ×4 connector, SmolLM2-360M text.
 SMOLVLM_500M_TEXT = dict(
@@ -274,12 +281,95 @@ def build_tiny_florence2(out_dir: str | Path, seed: int = 0) -> Path:
     return out_dir
 
 
+# google/siglip2-large-patch16-256, SimVLA 2.0's tower (a SiglipModel checkpoint): ViT-L/16 at 256 px.
+SIGLIP2_LARGE_VISION = dict(
+    hidden_size=1024,
+    intermediate_size=4096,
+    num_hidden_layers=24,
+    num_attention_heads=16,
+    image_size=256,
+    patch_size=16,
+    hidden_act="gelu_pytorch_tanh",
+    layer_norm_eps=1e-6,
+)
+BERT_UNCASED_VOCAB = 30522  # bert-base-uncased's vocabulary size, SimVLA 2.0's instruction embedding rows
+_BERT_SPECIAL = ["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]"]
+_WORDS = (  # noqa: SIM905 (60 words: a list literal of them would take 60 lines)
+    "a an the of to in on into onto from and it its put pick up place move open close turn push pull lift "
+    "black white red green blue yellow bowl plate cup mug pot pan lid stove drawer cabinet basket towel "
+    "carrot eggplant spoon cube block between left right top bottom front back next near ramekin"
+).split()
+
+
+def build_tiny_siglip(out_dir: str | Path, seed: int = 0) -> Path:
+    """A full SigLIP (text and vision towers, random weights) of the real classes at tiny width: 64 px views
+    of 16 px patches (16 tokens per view, width 32). SimVLA 2.0 keeps its vision tower alone."""
+    import torch
+    from transformers import SiglipModel
+
+    torch.manual_seed(seed)
+    config = SiglipConfig(
+        text_config=dict(
+            vocab_size=128,
+            hidden_size=32,
+            intermediate_size=64,
+            num_hidden_layers=1,
+            num_attention_heads=2,
+            max_position_embeddings=64,
+        ),
+        vision_config=dict(
+            hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2, image_size=64,
+            patch_size=16,
+        ),
+    )  # fmt: skip
+    SiglipModel(config).save_pretrained(out_dir)
+    return Path(out_dir)
+
+
+def siglip2_large_vision_dir(out_dir: str | Path) -> Path:
+    """SimVLA 2.0's tower as a config alone (random weights, `load_vlm_weights=False`): the benchmark's."""
+    SiglipVisionConfig(**SIGLIP2_LARGE_VISION).save_pretrained(out_dir)
+    return Path(out_dir)
+
+
+def build_wordpiece_tokenizer(out_dir: str | Path, vocab_size: int | None = None) -> Path:
+    """An uncased BERT WordPiece tokenizer (BERT's normaliser, pre-tokeniser, `[CLS] … [SEP]` template and
+    special tokens) over a small vocabulary: a few words plus every letter, digit and ASCII punctuation mark,
+    alone and as a `##` continuation, so any ASCII instruction encodes. `vocab_size` pads it with BERT's
+    `[unusedN]` tokens to that many rows (30522: bert-base-uncased's)."""
+    chars = [chr(c) for c in range(33, 127) if not chr(c).isupper()]
+    vocab = list(dict.fromkeys(_BERT_SPECIAL + _WORDS + chars + [f"##{c}" for c in chars if c.isalnum()]))
+    vocab += [f"[unused{i}]" for i in range(max(0, (vocab_size or 0) - len(vocab)))]
+    ids = {tok: i for i, tok in enumerate(vocab)}
+    tok = Tokenizer(models.WordPiece(vocab=ids, unk_token="[UNK]"))
+    tok.normalizer = normalizers.BertNormalizer(lowercase=True)
+    tok.pre_tokenizer = pre_tokenizers.BertPreTokenizer()
+    tok.post_processor = processors.TemplateProcessing(
+        single="[CLS] $A [SEP]", special_tokens=[("[CLS]", ids["[CLS]"]), ("[SEP]", ids["[SEP]"])]
+    )
+    tok.decoder = decoders.WordPiece()
+    roles = dict(
+        unk_token="[UNK]", pad_token="[PAD]", cls_token="[CLS]", sep_token="[SEP]", mask_token="[MASK]"
+    )
+    PreTrainedTokenizerFast(tokenizer_object=tok, model_max_length=512, **roles).save_pretrained(out_dir)
+    return Path(out_dir)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description="Write a tiny random-weight VLM directory (offline).")
     parser.add_argument("out_dir")
-    builders = dict(smolvlm=build_tiny_smolvlm, florence2=build_tiny_florence2, smolvlm2=build_tiny_smolvlm2)
+    builders = dict(
+        smolvlm=build_tiny_smolvlm,
+        florence2=build_tiny_florence2,
+        smolvlm2=build_tiny_smolvlm2,
+        siglip=build_tiny_siglip,
+        wordpiece=build_wordpiece_tokenizer,
+    )
     parser.add_argument(
-        "--arch", choices=list(builders), default="smolvlm", help="smolvlm2: SmolVLA's backbone, no weights"
+        "--arch",
+        choices=list(builders),
+        default="smolvlm",
+        help="smolvlm2: SmolVLA's backbone, no weights; siglip, wordpiece: SimVLA 2.0's tower, tokenizer",
     )
     args = parser.parse_args(argv)
     print(builders[args.arch](args.out_dir))

@@ -122,11 +122,16 @@ def eval_command(
     ]
 
 
-def small_simvla_flags(vlm: str, load_vlm_weights: bool = False) -> list[str]:
+def small_simvla_flags(vlm: str, load_vlm_weights: bool = False, tokenizer: str | None = None) -> list[str]:
     """The quick-start's SimVLA: a small head, small images and a higher LR, so that it trains on a CPU in
-    minutes."""
+    minutes. With `tokenizer`, SimVLA 2.0 (`vlm` is then its SigLIP tower) on the same head, LR and schedule
+    (SimVLA's: no freeze window, no warm-up), so that the two differ in the encoder alone."""
+    kind = ["--policy.type=simvla"]
+    if tokenizer is not None:
+        kind = ["--policy.type=simvla2", f"--policy.tokenizer_name={tokenizer}"]
+        kind += ["--policy.vlm_freeze_steps=0", "--policy.scheduler_warmup_steps=0"]
     return [
-        "--policy.type=simvla",
+        *kind,
         f"--policy.vlm_model_name={vlm}",
         f"--policy.load_vlm_weights={str(load_vlm_weights).lower()}",
         *([] if load_vlm_weights else ["--policy.image_size=64"]),
@@ -143,11 +148,12 @@ def untrained_copy(trained: Path, dst: Path) -> Path:
     import shutil
 
     import torch
+    from lerobot.policies.factory import get_policy_class
 
-    from lerobot_policy_simvla import SimVLAPolicy
     from lerobot_policy_simvla.checkpoint import load_config
 
     shutil.copytree(trained, dst, dirs_exist_ok=True)
     torch.manual_seed(0)
-    SimVLAPolicy(load_config(trained)).save_pretrained(dst)
+    config = load_config(trained)
+    get_policy_class(config.type)(config).save_pretrained(dst)
     return dst

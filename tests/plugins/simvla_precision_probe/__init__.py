@@ -1,10 +1,13 @@
-"""Test-only probe: the precision a SimVLA training step really computes in, in this process.
+"""Test-only probe: the precision and the random stream a SimVLA training step really computes in, in this
+process.
 
 Imported by `lerobot-train --policy.discover_packages_path=simvla_precision_probe` (tests/plugins on
 PYTHONPATH), it wraps `SimVLA.loss` and changes nothing it computes: each training loss appends one JSON line
-to $SIMVLA_PRECISION_PROBE with the dtypes that the model's Linear layers output during it.
+to $SIMVLA_PRECISION_PROBE with the dtypes that the model's Linear layers output during it, and a digest of
+the CPU RNG state the loss starts from (read, not drawn from): its noise, flow time and dropout come from it.
 """
 
+import hashlib
 import json
 import os
 
@@ -16,6 +19,7 @@ _loss = SimVLA.loss
 
 
 def loss(self, *args, **kwargs):
+    rng = hashlib.sha256(torch.get_rng_state().numpy().tobytes()).hexdigest()[:16]
     dtypes, hooks = set(), []
     for module in self.modules():
         if isinstance(module, torch.nn.Linear):
@@ -26,7 +30,7 @@ def loss(self, *args, **kwargs):
         for hook in hooks:
             hook.remove()
     with open(os.environ["SIMVLA_PRECISION_PROBE"], "a") as log:
-        log.write(json.dumps({"linear_outputs": sorted(dtypes)}) + "\n")
+        log.write(json.dumps({"linear_outputs": sorted(dtypes), "rng": rng}) + "\n")
     return value
 
 

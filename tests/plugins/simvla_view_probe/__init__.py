@@ -20,15 +20,16 @@ def prepare_inputs(self, batch, targets=False):
     return _prepare_inputs(self, batch, targets)
 
 
-def vlm_forward(self, images, image_mask, input_ids, text_mask):
+def vlm_forward(self, images, image_mask, input_ids, text_mask, shown=None):
     record = {
         "batch_cameras": list(_batch_cameras),
-        "vlm_views": images.shape[1],  # (B, V, 3, S, S)
+        "vlm_views": images.shape[1],  # (B, V, 3, S, S): the views the vision tower encodes
         "image_mask": None if image_mask is None else image_mask.tolist(),
+        "shown": None if shown is None else list(shown),  # the view slots they fill; None: every slot
     }
     with open(os.environ["SIMVLA_VIEW_PROBE"], "a") as log:
         log.write(json.dumps(record) + "\n")
-    return _vlm_forward(self, images, image_mask, input_ids, text_mask)
+    return _vlm_forward(self, images, image_mask, input_ids, text_mask, shown)
 
 
 SimVLAPolicy.prepare_inputs, VLMBackbone.forward = prepare_inputs, vlm_forward

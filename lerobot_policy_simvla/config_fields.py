@@ -72,6 +72,12 @@ def knob(default, accepts: Accepts, source: str):
     return _field(default, accepts=accepts, source=source)
 
 
+def redefault(config_class, name: str, default, source: str):
+    """A subclass's paper knob that only changes `config_class`'s default (and cites its own source): it
+    accepts what the field of `config_class` accepts, declared there once."""
+    return knob(default, config_class.__dataclass_fields__[name].metadata["accepts"], source)
+
+
 def setting(default, accepts: Accepts, why: str):
     """A field that is not a paper knob: its default, what it accepts, and why it exists."""
     return _field(default, accepts=accepts, why=why)

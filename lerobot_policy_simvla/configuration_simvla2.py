@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 from lerobot.configs import PreTrainedConfig
 
-from .config_fields import A_FLAG, A_TEXT, Accepts, a_real, an_int, knob, one_of, setting
+from .config_fields import A_FLAG, A_TEXT, Accepts, a_real, an_int, knob, redefault, setting
 from .configuration_simvla import PROBABILITY, SimVLAConfig
 
 SRC = "SimVLA2 "  # the authors' repository at 9ccca00
@@ -22,15 +22,20 @@ SRC = "SimVLA2 "  # the authors' repository at 9ccca00
 @dataclass
 class SimVLA2Config(SimVLAConfig):
     # --- observation and action -------------------------------------------------------------------------
-    chunk_size: int = knob(10, an_int(1), SRC + "training/train_libero.sh: --num_actions 10")
-    n_action_steps: int = knob(
-        5, an_int(1, "an int ≥ 1 (and ≤ chunk_size)"), SRC + "evaluation/libero/libero_client.py: replan 5"
+    chunk_size: int = redefault(
+        SimVLAConfig, "chunk_size", 10, SRC + "training/train_libero.sh: --num_actions 10"
     )
-    num_inference_steps: int = knob(
-        10, an_int(1), SRC + "evaluation/libero/serve_simvla2_libero.py: --flow_steps 10"
+    n_action_steps: int = redefault(
+        SimVLAConfig, "n_action_steps", 5, SRC + "evaluation/libero/libero_client.py: replan 5"
     )
-    normalization_eps: float = knob(
-        1e-6, a_real(expected="a finite float > 0"), SRC + "models/action_hub.py: (x - mean) / (std + 1e-6)"
+    num_inference_steps: int = redefault(
+        SimVLAConfig,
+        "num_inference_steps",
+        10,
+        SRC + "evaluation/libero/serve_simvla2_libero.py: --flow_steps 10",
+    )
+    normalization_eps: float = redefault(
+        SimVLAConfig, "normalization_eps", 1e-6, SRC + "models/action_hub.py: (x - mean) / (std + 1e-6)"
     )
     # --- the encoder: a vision tower and an instruction embedding ------------------------------------------
     vlm_model_name: str = knob(
@@ -43,14 +48,18 @@ class SimVLA2Config(SimVLAConfig):
         Accepts(A_TEXT.test, "a tokenizer hub id or local directory"),
         SRC + "models/configuration_simvla2.py: tokenizer_name (its vocabulary only, no BERT weight)",
     )
-    image_size: int = knob(
-        256, an_int(1, "an int ≥ 1 (a multiple of the tower's patch)"), SRC + "models/processing_simvla2.py"
+    image_size: int = redefault(SimVLAConfig, "image_size", 256, SRC + "models/processing_simvla2.py")
+    resize_interpolation: str = redefault(
+        SimVLAConfig,
+        "resize_interpolation",
+        "bicubic",
+        SRC + "models/processing_simvla2.py: bicubic, antialias",
     )
-    resize_interpolation: str = knob(
-        "bicubic", one_of("bilinear", "bicubic"), SRC + "models/processing_simvla2.py: bicubic, antialias"
-    )
-    mask_padding: bool = knob(
-        False, A_FLAG, SRC + "models/processing_simvla2.py: TEXT_ATTN_MASK unset, so text pads are attended"
+    mask_padding: bool = redefault(
+        SimVLAConfig,
+        "mask_padding",
+        False,
+        SRC + "models/processing_simvla2.py: TEXT_ATTN_MASK unset: pads attended",
     )
     num_views: int = knob(
         3, an_int(1), SRC + "models/processing_simvla2.py: num_views 3 view slots (only real views enter)"
@@ -61,22 +70,30 @@ class SimVLA2Config(SimVLAConfig):
         SRC + "datasets/dataset_base.py: lang_dropout_prob 0.0 (train_bridge.sh: 0.1, the empty instruction)",
     )
     # --- the action head --------------------------------------------------------------------------------
-    head_max_len: int = knob(
-        1024, an_int(2, "an int > chunk_size"), SRC + "training/train_libero.sh: --max_len_seq 1024"
+    head_max_len: int = redefault(
+        SimVLAConfig, "head_max_len", 1024, SRC + "training/train_libero.sh: --max_len_seq 1024"
     )
     # --- the recipe ---------------------------------------------------------------------------------------
-    optimizer_lr: float = knob(5e-4, a_real(), SRC + "training/train_libero.sh: --learning_rate 5e-4")
-    vlm_lr_multiplier: float = knob(
-        0.1, a_real(lo_open=False), SRC + "training/train_libero.sh: --learning_coef_vision 0.1"
+    optimizer_lr: float = redefault(
+        SimVLAConfig, "optimizer_lr", 5e-4, SRC + "training/train_libero.sh: --learning_rate 5e-4"
+    )
+    vlm_lr_multiplier: float = redefault(
+        SimVLAConfig, "vlm_lr_multiplier", 0.1, SRC + "training/train_libero.sh: --learning_coef_vision 0.1"
     )
     text_lr_multiplier: float = knob(
         1.0, a_real(lo_open=False), SRC + "training/train_libero.sh: --learning_coef_text 1.0"
     )
-    scheduler_warmup_steps: int = knob(
-        2000, an_int(0), SRC + "training/train_libero.sh: --warmup_steps 2000 --use_warmup"
+    scheduler_warmup_steps: int = redefault(
+        SimVLAConfig,
+        "scheduler_warmup_steps",
+        2000,
+        SRC + "training/train_libero.sh: --warmup_steps 2000 --use_warmup",
     )
-    vlm_freeze_steps: int = knob(
-        1000, an_int(0), SRC + "train_simvla2.py: --freeze_steps 1000 (theirs: LR 0; here: frozen)"
+    vlm_freeze_steps: int = redefault(
+        SimVLAConfig,
+        "vlm_freeze_steps",
+        1000,
+        SRC + "train_simvla2.py: --freeze_steps 1000 (theirs: LR 0; here: frozen)",
     )
     # --- not a knob --------------------------------------------------------------------------------------
     absolute_pose_actions: bool = setting(

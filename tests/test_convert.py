@@ -25,21 +25,14 @@ MEAN_S, STD_S = torch.linspace(-1, 1, 8), torch.linspace(0.1, 0.8, 8)
 MEAN_A, STD_A = torch.linspace(-0.5, 0.5, 7), torch.linspace(0.2, 1.0, 7)
 
 
-def upstream_checkpoint(root, vlm_dir, **config_overrides):
-    root.mkdir(parents=True, exist_ok=True)
-    g = torch.Generator().manual_seed(0)
-
-    def rnd(*shape, s=0.2):
-        return torch.randn(*shape, generator=g) * s
-
-    vlm = AutoModelForImageTextToText.from_pretrained(vlm_dir)
-    sd = {f"vlm.{k}": v.clone() for k, v in vlm.state_dict().items()}
-    width = vlm.config.text_config.hidden_size
-    sd |= {
+def authors_transformer(rnd, context_width: int, state_dim: int) -> dict[str, torch.Tensor]:
+    """Random weights of the authors' action transformer (SimVLA's and SimVLA 2.0's alike), by their names:
+    H wide, DEPTH blocks, a 7-d action, drawn with `rnd(*shape, s=...)`."""
+    sd = {
         "transformer.pos_emb": rnd(1, 512, H, s=0.02),
-        "transformer.action_encoder.weight": rnd(H, 7 + 8 + 32),
+        "transformer.action_encoder.weight": rnd(H, 7 + state_dim + 32),
         "transformer.action_encoder.bias": rnd(H),
-        "transformer.vlm_proj.weight": rnd(H, width),
+        "transformer.vlm_proj.weight": rnd(H, context_width),
         "transformer.vlm_proj.bias": rnd(H),
         "transformer.norm.weight": 1 + rnd(H),
         "transformer.norm.bias": rnd(H),
@@ -62,6 +55,20 @@ def upstream_checkpoint(root, vlm_dir, **config_overrides):
             p + "mlp.fc2.weight": rnd(H, 4 * H),
             p + "mlp.fc2.bias": rnd(H),
         }
+    return sd
+
+
+def upstream_checkpoint(root, vlm_dir, **config_overrides):
+    root.mkdir(parents=True, exist_ok=True)
+    g = torch.Generator().manual_seed(0)
+
+    def rnd(*shape, s=0.2):
+        return torch.randn(*shape, generator=g) * s
+
+    vlm = AutoModelForImageTextToText.from_pretrained(vlm_dir)
+    sd = {f"vlm.{k}": v.clone() for k, v in vlm.state_dict().items()}
+    width = vlm.config.text_config.hidden_size
+    sd |= authors_transformer(rnd, context_width=width, state_dim=8)
     save_file({k: v.contiguous() for k, v in sd.items()}, str(root / "model.safetensors"))
     config = {
         "model_type": "smolvlm_vla",

@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from conftest import TWO_STEPS, run_cli
 from lerobot.policies.factory import make_pre_post_processors
 from safetensors.torch import save_file
+from test_convert import DEPTH, H, authors_transformer
 from transformers import AutoTokenizer, SiglipVisionModel
 
 from lerobot_policy_simvla import SimVLA2Policy
@@ -26,7 +27,7 @@ from lerobot_policy_simvla.checkpoint import load_config
 from lerobot_policy_simvla.tools import convert_simvla2
 from lerobot_policy_simvla.tools.convert import main
 
-H, DEPTH, HEADS, SIZE, EPS = 32, 2, 4, 64, 1e-6
+HEADS, SIZE, EPS = 4, 64, 1e-6  # H and DEPTH: the authors' transformer of test_convert
 RESIZE = F.interpolate  # theirs, held here: the antialias flip replaces torch's for the policy alone
 IMAGENET = (torch.tensor([0.485, 0.456, 0.406]), torch.tensor([0.229, 0.224, 0.225]))
 TASK = "put the carrot on the plate"
@@ -62,24 +63,7 @@ def their_checkpoint(root, siglip, tokenizer, mode):
     sd = {f"vision_model.{k}": v.clone() for k, v in tower.state_dict().items() if ".head." not in k}
     vocab = len(AutoTokenizer.from_pretrained(tokenizer))
     sd["text_embedding.weight"] = torch.randn(vocab, H, generator=g)
-    sd |= {
-        "transformer.pos_emb": rnd(1, 512, H, s=0.02),
-        "transformer.vlm_proj.weight": rnd(H, H),
-        "transformer.vlm_proj.bias": rnd(H),
-        "transformer.action_encoder.weight": rnd(H, 7 + state_dim + 32),
-        "transformer.action_encoder.bias": rnd(H),
-        "transformer.norm.weight": 1 + rnd(H),
-        "transformer.norm.bias": rnd(H),
-        "transformer.action_decoder.weight": rnd(7, H),
-        "transformer.action_decoder.bias": rnd(7),
-    }
-    for i in range(DEPTH):
-        p = f"transformer.blocks.{i}."
-        for name, shape in [("attn.qkv", (3 * H, H)), ("attn.proj", (H, H)), ("mlp.fc1", (4 * H, H))]:
-            sd |= {p + name + ".weight": rnd(*shape), p + name + ".bias": rnd(shape[0])}
-        sd |= {p + "mlp.fc2.weight": rnd(H, 4 * H), p + "mlp.fc2.bias": rnd(H)}
-        for norm in ("norm1", "norm2"):
-            sd |= {p + norm + ".weight": 1 + rnd(H), p + norm + ".bias": rnd(H)}
+    sd |= authors_transformer(rnd, context_width=H, state_dim=state_dim)
     save_file({k: v.contiguous() for k, v in sd.items()}, str(root / "model.safetensors"))
     config = dict(
         model_type="simvla2",

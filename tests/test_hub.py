@@ -32,6 +32,22 @@ def offline_hub(checkpoint: Path, cache: Path, repo: str = REPO) -> Path:
     return cache
 
 
+def fine_tune_from_hub(repo: str, dataset: Path, out: Path, env: dict) -> Path:
+    """`lerobot-train --policy.path=<hub id>` for two steps on the tiny dataset; its last checkpoint."""
+    run_cli(
+        "lerobot-train",
+        f"--policy.path={repo}",
+        "--dataset.repo_id=local/tiny",
+        f"--dataset.root={dataset}",
+        "--policy.push_to_hub=false",
+        "--policy.device=cpu",
+        *TWO_STEPS,
+        f"--output_dir={out}",
+        env=env,
+    )
+    return out / "checkpoints" / "last" / "pretrained_model"
+
+
 @pytest.fixture(scope="module")
 def hub_cache(trained_checkpoint, tmp_path_factory) -> Path:
     return offline_hub(trained_checkpoint, tmp_path_factory.mktemp("hf") / "hub")
@@ -72,19 +88,7 @@ def test_lerobot_eval_and_finetune_from_a_hub_id(hub_cache, tiny_dataset, tmp_pa
     )
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1
-    run_cli(
-        "lerobot-train",
-        f"--policy.path={REPO}",
-        "--dataset.repo_id=local/tiny",
-        f"--dataset.root={tiny_dataset}",
-        "--policy.push_to_hub=false",
-        "--policy.device=cpu",
-        *TWO_STEPS,
-        f"--output_dir={tmp_path / 'ft'}",
-        env=env,
-    )
-    ft = tmp_path / "ft" / "checkpoints" / "last" / "pretrained_model"
-    tuned = SimVLAPolicy.from_pretrained(ft)
+    tuned = SimVLAPolicy.from_pretrained(fine_tune_from_hub(REPO, tiny_dataset, tmp_path / "ft", env))
     assert int(tuned.training_forward_passes) == 2 + 2  # continued from the hub checkpoint's 2 steps
 
 

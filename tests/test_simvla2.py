@@ -6,11 +6,11 @@ import json
 
 import pytest
 import torch
-from conftest import TWO_STEPS, make_batch, make_simvla2_config, run_cli
+from conftest import make_batch, make_simvla2_config
 from lerobot.configs import FeatureType, PolicyFeature, PreTrainedConfig
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 from safetensors.torch import load_file
-from test_hub import offline_hub
+from test_hub import fine_tune_from_hub, offline_hub
 from transformers import AutoTokenizer, SiglipModel
 
 from lerobot_policy_simvla import SimVLA2Config, SimVLA2Policy, SimVLAPolicy
@@ -180,18 +180,7 @@ def test_hub_round_trip_and_fine_tune(trained_simvla2_checkpoint, tiny_dataset, 
         local.predict_action_chunk(batch, noise=noise), hub.predict_action_chunk(batch, noise=noise)
     )
     env = {"HF_HUB_CACHE": str(cache), "HF_HUB_OFFLINE": "1"}
-    run_cli(
-        "lerobot-train",
-        f"--policy.path={repo}",
-        "--dataset.repo_id=local/tiny",
-        f"--dataset.root={tiny_dataset}",
-        "--policy.push_to_hub=false",
-        "--policy.device=cpu",
-        *TWO_STEPS,
-        f"--output_dir={tmp_path / 'ft'}",
-        env=env,
-    )
-    tuned = SimVLA2Policy.from_pretrained(tmp_path / "ft" / "checkpoints" / "last" / "pretrained_model")
+    tuned = SimVLA2Policy.from_pretrained(fine_tune_from_hub(repo, tiny_dataset, tmp_path / "ft", env))
     assert int(tuned.training_forward_passes) == 4
 
 

@@ -533,15 +533,20 @@ def test_checkpoint_features_that_do_not_match_the_weights(saved):
 # --- saved processors of a checkpoint from before the checked steps (LeRobot's steps, a stats file each):
 # checked when the policy loads (lerobot-eval then loads them unchecked). Today's steps check their own stats
 # wherever they load: tests/test_processor_stats.py
+def saved_with(policy, path, pipelines):
+    """`policy` saved to `path`, with the processor `pipelines` beside it (as lerobot-train saves them)."""
+    policy.save_pretrained(path)
+    for pipeline in pipelines:
+        pipeline.save_pretrained(path)
+    return path
+
+
 @pytest.fixture(scope="module")
 def saved_with_processors(policy, tmp_path_factory):
     from lerobot.processor import make_default_pre_post_processors
 
-    path = tmp_path_factory.mktemp("ckpt_pp") / "p"
-    policy.save_pretrained(path)
-    for pipeline in make_default_pre_post_processors(policy.config, STATS):
-        pipeline.save_pretrained(path)
-    return path
+    pipelines = make_default_pre_post_processors(policy.config, STATS)
+    return saved_with(policy, tmp_path_factory.mktemp("ckpt_pp") / "p", pipelines)
 
 
 PRE_STATS = "policy_preprocessor_step_3_normalizer_processor.safetensors"
@@ -668,11 +673,8 @@ PRE_STATE, POST_STATE = "policy_preprocessor_step_3.safetensors", "policy_postpr
 
 @pytest.fixture(scope="module")
 def saved_with_checked_processors(policy, tmp_path_factory):
-    path = tmp_path_factory.mktemp("ckpt_checked") / "p"
-    policy.save_pretrained(path)
-    for pipeline in make_simvla_pre_post_processors(policy.config, STATS):
-        pipeline.save_pretrained(path)
-    return path
+    pipelines = make_simvla_pre_post_processors(policy.config, STATS)
+    return saved_with(policy, tmp_path_factory.mktemp("ckpt_checked") / "p", pipelines)
 
 
 STATS_FILE_CASES = {  # case: the edit, the error, the file its message starts with, the fix it ends with

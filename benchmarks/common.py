@@ -276,19 +276,19 @@ def machine_info(device) -> dict:
 # The GPU check's toy size (`--tiny` of bench.py, train_memory.py, cuda_syncs.py): tiny VLM configs at the
 # real image sizes and tokens per view, and tiny heads: every row runs the real code in seconds on a CPU.
 def toy_vlms(assets: dict[str, Path]) -> None:
-    """Overwrite the real-size VLM configs that `build_assets` wrote with tiny ones of the same
-    classes: SimVLA's Idefics3 at 384 px (36 tokens per view, as SmolVLM-500M), SmolVLA's SmolVLM2 at 512 px
-    (64 tokens per view, as SmolVLM2-500M)."""
-    from transformers import SiglipVisionConfig, SmolVLMConfig
+    """Overwrite the real-size VLM configs that `build_assets` wrote with tiny ones of the same classes, on
+    the real grids: both towers are 512 px of 16 px patches, as the real ones (transformers' Idefics3 position
+    buckets come from the tower's size: a 384 px tower, 24 a side, gets one float-rounded bucket more in torch
+    than in ONNX, and its export fails); SimVLA's 384 px views give 36 tokens, SmolVLA's 512 px views 64."""
+    from transformers import Idefics3Config, SiglipVisionConfig, SmolVLMConfig
 
     from lerobot_policy_simvla.tools import offline_vlm as ov
 
     tok = ov.smolvlm2_tokenizer()
     vocab, image_token = ov._round_vocab(len(tok)), tok.convert_tokens_to_ids("<image>")
-    for key, config_class, size in (("simvla_vlm", None, 384), ("smolvla_vlm", SmolVLMConfig, 512)):
-        kw = {"config_class": config_class} if config_class else {}
-        cfg = ov.tiny_smolvlm_config(vocab, image_token, image_size=size, **kw)
-        cfg.vision_config.patch_size, cfg.scale_factor = 16, 4  # the real models' grid: 384 px → 6 × 6
+    for key, config_class in (("simvla_vlm", Idefics3Config), ("smolvla_vlm", SmolVLMConfig)):
+        cfg = ov.tiny_smolvlm_config(vocab, image_token, image_size=512, config_class=config_class)
+        cfg.vision_config.patch_size, cfg.scale_factor = 16, 4
         cfg.save_pretrained(assets[key])
     # SimVLA 2.0's tower, tiny, on the real grid (256 px / 16 = 256 tokens a view)
     toy = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2)

@@ -65,7 +65,7 @@ def simvla_flops(cfg, vlm_config, n_views: int) -> dict[str, float]:
     lm = t.num_hidden_layers * _llama_layer(
         n_ctx, t.hidden_size, t.num_attention_heads, t.num_key_value_heads, head_dim, t.intermediate_size
     )
-    d, h, depth = cfg.head_hidden_size, cfg.chunk_size, cfg.head_depth
+    (d, depth, _), h = cfg.head_dims, cfg.chunk_size
     mlp = int(d * cfg.head_mlp_ratio)
     context_proj = _linear(n_ctx, t.hidden_size, d)
     io = _linear(h, cfg.action_dim + cfg.state_dim + cfg.head_time_dim, d) + _linear(h, d, cfg.action_dim)

@@ -34,6 +34,16 @@ def test_prefix_cache_is_cheaper_per_step(tiny_smolvlm):
         simvla_flops(make_config(tiny_smolvlm, conditioning="adaln"), vlm_config, 2)
 
 
+def test_flop_model_reads_the_head_size_preset(tiny_smolvlm):
+    """Without the three head overrides (the paper sizes), the head is head_size's preset."""
+    vlm_config = SimVLAPolicy(make_config(tiny_smolvlm)).vlm_config
+    unset = dict(head_hidden_size=None, head_depth=None, head_num_heads=None)
+    for size, dims in (("small", (768, 12, 12)), ("large", (1024, 24, 16))):
+        preset = simvla_flops(make_config(tiny_smolvlm, head_size=size, **unset), vlm_config, 2)
+        given = simvla_flops(make_config(tiny_smolvlm, **dict(zip(unset, dims, strict=True))), vlm_config, 2)
+        assert preset == given
+
+
 def test_counted_flops_sees_attention():
     q = torch.randn(1, 2, 16, 8)
     flops, _ = counted_flops(lambda: torch.nn.functional.scaled_dot_product_attention(q, q, q))

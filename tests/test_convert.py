@@ -58,6 +58,33 @@ def authors_transformer(rnd, context_width: int, state_dim: int) -> dict[str, to
     return sd
 
 
+def authors_velocity(sd, action_inputs, z, valid=None):
+    """The authors' action transformer forward on `authors_transformer`'s weights (SimVLA's and SimVLA 2.0's
+    alike): [action tokens | projected z] with learned positions, DEPTH pre-LN blocks (`valid`: the optional
+    key mask), the velocity of the action tokens. `action_inputs`: (B, chunk, action + state + time)."""
+
+    def lin(x, name):
+        return x @ sd[name + ".weight"].T + sd[name + ".bias"]
+
+    def ln(x, name):
+        return F.layer_norm(x, (H,), sd[name + ".weight"], sd[name + ".bias"], eps=1e-5)
+
+    b, chunk = action_inputs.shape[:2]
+    seq = torch.cat([lin(action_inputs, "transformer.action_encoder"), lin(z, "transformer.vlm_proj")], 1)
+    seq = seq + sd["transformer.pos_emb"][:, : seq.shape[1]]
+    n, hd = seq.shape[1], H // HEADS
+    for i in range(DEPTH):
+        p = f"transformer.blocks.{i}."
+        qkv = lin(ln(seq, p + "norm1"), p + "attn.qkv").view(b, n, 3, HEADS, hd).permute(2, 0, 3, 1, 4)
+        scores = qkv[0] @ qkv[1].transpose(-1, -2) / math.sqrt(hd)
+        if valid is not None:
+            scores = scores.masked_fill(~valid, float("-inf"))
+        att = torch.softmax(scores, -1) @ qkv[2]
+        seq = seq + lin(att.transpose(1, 2).reshape(b, n, H), p + "attn.proj")
+        seq = seq + lin(F.gelu(lin(ln(seq, p + "norm2"), p + "mlp.fc1"), approximate="tanh"), p + "mlp.fc2")
+    return lin(ln(seq[:, :chunk], "transformer.norm"), "transformer.action_decoder")
+
+
 def upstream_checkpoint(root, vlm_dir, **config_overrides):
     root.mkdir(parents=True, exist_ok=True)
     g = torch.Generator().manual_seed(0)
@@ -153,31 +180,12 @@ def reference_chunk(sd, vlm_dir, images, state, task, noise, stats, num_views=3)
 
         s = (state - mean_s) / (std_s + 1e-6)  # upstream z-score with std + 1e-6
 
-        def lin(x, name):
-            return x @ sd[name + ".weight"].T + sd[name + ".bias"]
-
-        def ln(x, name):
-            return F.layer_norm(x, (H,), sd[name + ".weight"], sd[name + ".bias"], eps=1e-5)
-
         freqs = 100.0 ** (-torch.arange(16) / 16)
         x = noise.clone()
         for k in range(10):
             t = 1.0 - k / 10
             temb = torch.cat([torch.cos(t * freqs), torch.sin(t * freqs)]).expand(b, CHUNK, 32)
-            act = lin(torch.cat([x, s[:, None].expand(b, CHUNK, 8), temb], -1), "transformer.action_encoder")
-            seq = torch.cat([act, lin(z, "transformer.vlm_proj")], 1)
-            seq = seq + sd["transformer.pos_emb"][:, : seq.shape[1]]
-            n, hd = seq.shape[1], H // HEADS
-            for i in range(DEPTH):
-                p = f"transformer.blocks.{i}."
-                qkv = (
-                    lin(ln(seq, p + "norm1"), p + "attn.qkv").view(b, n, 3, HEADS, hd).permute(2, 0, 3, 1, 4)
-                )
-                att = torch.softmax(qkv[0] @ qkv[1].transpose(-1, -2) / math.sqrt(hd), -1) @ qkv[2]
-                seq = seq + lin(att.transpose(1, 2).reshape(b, n, H), p + "attn.proj")
-                hidden = F.gelu(lin(ln(seq, p + "norm2"), p + "mlp.fc1"), approximate="tanh")
-                seq = seq + lin(hidden, p + "mlp.fc2")
-            v = lin(ln(seq[:, :CHUNK], "transformer.norm"), "transformer.action_decoder")
+            v = authors_velocity(sd, torch.cat([x, s[:, None].expand(b, CHUNK, 8), temb], -1), z)
             x = x - 0.1 * v
         return x * (std_a + 1e-6) + mean_a  # upstream un-normalisation
 

@@ -19,7 +19,7 @@ import torch.nn.functional as F
 from conftest import TWO_STEPS, run_cli
 from lerobot.policies.factory import make_pre_post_processors
 from safetensors.torch import save_file
-from test_convert import DEPTH, H, authors_transformer
+from test_convert import DEPTH, HEADS, H, authors_transformer, authors_velocity
 from transformers import AutoTokenizer, SiglipVisionModel
 
 from lerobot_policy_simvla import SimVLA2Policy
@@ -27,7 +27,7 @@ from lerobot_policy_simvla.checkpoint import load_config
 from lerobot_policy_simvla.tools import convert_simvla2
 from lerobot_policy_simvla.tools.convert import main
 
-HEADS, SIZE, EPS = 4, 64, 1e-6  # H and DEPTH: the authors' transformer of test_convert
+SIZE, EPS = 64, 1e-6  # H, DEPTH, HEADS: the authors' transformer of test_convert
 RESIZE = F.interpolate  # theirs, held here: the antialias flip replaces torch's for the policy alone
 IMAGENET = (torch.tensor([0.485, 0.456, 0.406]), torch.tensor([0.229, 0.224, 0.225]))
 TASK = "put the carrot on the plate"
@@ -131,37 +131,13 @@ def generate_actions(sd, siglip, tokenizer, mode, frames, state, noise, stats):
         else:
             s = (state - s_stats["mean"]) / (s_stats["std"] + EPS)
 
-        def lin(x, name):
-            return x @ sd[name + ".weight"].T + sd[name + ".bias"]
-
-        def ln(x, name):
-            return F.layer_norm(x, (H,), sd[name + ".weight"], sd[name + ".bias"], eps=1e-5)
-
         x, t, dt = noise.clone(), 1.0, -1.0 / steps
         freqs = torch.exp(-math.log(100) * torch.arange(16, dtype=torch.float32) / 16)
         while t > -dt / 2:
             args = torch.full((b,), t)[:, None] * freqs[None]
             temb = torch.cat([args.cos(), args.sin()], -1)[:, None].expand(b, chunk, 32)
-            tokens = lin(
-                torch.cat([x, s[:, None].expand(b, chunk, state_dim), temb], -1), "transformer.action_encoder"
-            )
-            seq = torch.cat([tokens, lin(z, "transformer.vlm_proj")], 1)
-            seq = seq + sd["transformer.pos_emb"][:, : seq.shape[1]]
-            n, hd = seq.shape[1], H // HEADS
-            for i in range(DEPTH):
-                p = f"transformer.blocks.{i}."
-                qkv = (
-                    lin(ln(seq, p + "norm1"), p + "attn.qkv").view(b, n, 3, HEADS, hd).permute(2, 0, 3, 1, 4)
-                )
-                scores = qkv[0] @ qkv[1].transpose(-1, -2) / math.sqrt(hd)
-                if valid is not None:
-                    scores = scores.masked_fill(~valid, float("-inf"))
-                att = torch.softmax(scores, -1) @ qkv[2]
-                seq = seq + lin(att.transpose(1, 2).reshape(b, n, H), p + "attn.proj")
-                seq = seq + lin(
-                    F.gelu(lin(ln(seq, p + "norm2"), p + "mlp.fc1"), approximate="tanh"), p + "mlp.fc2"
-                )
-            x = x + dt * lin(ln(seq[:, :chunk], "transformer.norm"), "transformer.action_decoder")
+            action_inputs = torch.cat([x, s[:, None].expand(b, chunk, state_dim), temb], -1)
+            x = x + dt * authors_velocity(sd, action_inputs, z, valid)
             t = t + dt
         if quantile:
             return (x + 1) / 2 * (a_stats["q99"] - a_stats["q01"] + EPS) + a_stats["q01"]

@@ -32,6 +32,14 @@ def time_embedding(t: torch.Tensor, dim: int, max_period: float = 100.0) -> torc
     return torch.cat([angles.cos(), angles.sin()], dim=-1)
 
 
+def token_columns(action_dim: int, state_dim: int, time_dim: int, conditioning: str) -> list[tuple[str, int]]:
+    """The action encoder's input columns, in order: each action token is [x_t | s_t | time embedding] (the
+    authors' layout); AdaLN's is x_t alone (proprio and time enter its modulation)."""
+    if conditioning == "adaln":
+        return [("action", action_dim)]
+    return [("action", action_dim), ("state", state_dim), ("time", time_dim)]
+
+
 class Attention(nn.Module):
     """Multi-head attention on SDPA. Queries from x; keys/values from x, or from `context` (cross-attention),
     extended with `prefix_kv` when given (the context stream's keys/values of the prefix cache)."""
@@ -166,7 +174,7 @@ class ActionHead(nn.Module):
         # blocks once per chunk and each Euler step reuses its per-layer keys/values.
         self.prefix_cache, self.max_len = prefix_cache, max_len
         adaln = conditioning == "adaln"
-        token_in = action_dim if adaln else action_dim + state_dim + time_dim
+        token_in = sum(n for _, n in token_columns(action_dim, state_dim, time_dim, conditioning))
         self.action_encoder = nn.Linear(token_in, hidden_size)
         self.context_proj = nn.Linear(context_dim, hidden_size)
         self.pos_emb = nn.Parameter(torch.zeros(1, max_len, hidden_size))
@@ -247,7 +255,7 @@ class ActionHead(nn.Module):
                 x = self._call_block(blk, x, cond)
             shift, scale = self.final_modulation(F.silu(cond))[:, None].chunk(2, dim=-1)
             return self.action_decoder(self.norm(x) * (1 + scale) + shift)
-        # proprio and time broadcast to every action token (the authors' layout): (B, H, d_a + d_s + time_dim)
+        # proprio and time broadcast to every action token (token_columns): (B, H, d_a + d_s + time_dim)
         per_token = torch.cat(
             [x_t, ctx.state[:, None].expand(b, h, -1).to(x_t.dtype), temb[:, None].expand(b, h, -1)], dim=-1
         )

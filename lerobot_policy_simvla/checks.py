@@ -40,6 +40,7 @@ def broken_rule_between_fields(c) -> str | None:
     """The first rule between fields that `c` breaks, as its message; None if it breaks none."""
     hidden, _, heads = c.head_dims
     lacks = sorted({"VISUAL", "STATE", "ACTION"} - set(c.normalization_mapping))
+    horizon = c.rtc_config.execution_horizon if c.rtc_enabled else 0  # Real-Time Chunking's
     rules = {  # message: broken?
         f"n_obs_steps={c.n_obs_steps} is invalid: SimVLA conditions on one observation o_t (§3.1), so it "
         "must be 1": c.n_obs_steps != 1,
@@ -61,13 +62,24 @@ def broken_rule_between_fields(c) -> str | None:
         "leave --policy.compile_model, --policy.cuda_graph and --policy.inference_bf16 off": (
             c.runtime == "onnxruntime" and (c.compile_model or c.cuda_graph or c.inference_bf16)
         ),
+        f"RTC execution_horizon={horizon} exceeds chunk_size={c.chunk_size}: the previous chunk's leftover "
+        f"is cut to the horizon and must fit in one chunk; set --inference.rtc.execution_horizon="
+        f"{c.chunk_size} or less": horizon > c.chunk_size,
+        "cuda_graph=True cannot run with Real-Time Chunking (the graphed Euler step has no RTC guidance, and "
+        "it is unverified without a GPU): leave --policy.cuda_graph off, or use --inference.type=sync": (
+            c.cuda_graph and c.rtc_enabled
+        ),
+        "runtime='onnxruntime' cannot run Real-Time Chunking: RTC's guidance differentiates through the head "
+        "(autograd), which the exported graphs do not have: use --inference.type=sync, or "
+        "--policy.runtime=torch": c.runtime == "onnxruntime" and c.rtc_config is not None,
     }
     return next((message for message, broken in rules.items() if broken), None)
 
 
 def check_config(c) -> None:
-    """Every field of a SimVLAConfig at construction, by what its metadata accepts, then the rules between
-    fields: a bad flag fails before any model is built, naming the field, the value and what is accepted."""
+    """Every field of a SimVLAConfig, by what its metadata accepts, then the rules between fields: when a
+    config is built, and again when lerobot-rollout sets Real-Time Chunking's rtc_config on a loaded policy.
+    A bad flag fails before any model is built, naming the field, the value and what is accepted."""
     if c.dtype == "float16":
         raise ValueError(FLOAT16)
     for f in fields(c):
@@ -77,30 +89,6 @@ def check_config(c) -> None:
     broken = broken_rule_between_fields(c)
     if broken:
         raise ValueError(broken)
-    check_rtc(c)
-
-
-def check_rtc(c) -> None:
-    """Real-Time Chunking's settings fit the policy (also when lerobot-rollout sets them on a loaded one)."""
-    rtc = c.rtc_config
-    if c.rtc_enabled and rtc.execution_horizon > c.chunk_size:
-        raise ValueError(
-            f"RTC execution_horizon={rtc.execution_horizon} exceeds chunk_size={c.chunk_size}: the "
-            "previous chunk's leftover is cut to the horizon and must fit in one chunk; set "
-            f"--inference.rtc.execution_horizon={c.chunk_size} or less"
-        )
-    if c.cuda_graph and c.rtc_enabled:
-        raise ValueError(
-            "cuda_graph=True cannot run with Real-Time Chunking (the graphed Euler step has no RTC "
-            "guidance, and it is unverified without a GPU): leave --policy.cuda_graph off, or use "
-            "--inference.type=sync"
-        )
-    if c.runtime == "onnxruntime" and c.rtc_config is not None:
-        raise ValueError(
-            "runtime='onnxruntime' cannot run Real-Time Chunking: RTC's guidance differentiates through the "
-            "head (autograd), which the exported graphs do not have: use --inference.type=sync, or "
-            "--policy.runtime=torch"
-        )
 
 
 def check_features(c) -> None:

@@ -23,6 +23,7 @@ from lerobot.configs import FeatureType
 from lerobot.utils.feature_utils import dataset_to_policy_features
 from torch import Tensor
 
+from .action_head import token_columns
 from .compat import cli_rename_map, is_resume
 from .configuration_simvla import SimVLAConfig
 
@@ -98,9 +99,10 @@ def adapt_weights(
     model's own state dict. Returns the weights and one 'name: how' entry per adapted tensor. A tensor whose
     other dimensions differ too is left as it is, for the strict load to report."""
     a, s = (saved.action_dim, config.action_dim), (saved.state_dim, config.state_dim)
-    t = (saved.head_time_dim,) * 2  # the head's own width: another head_time_dim fails the strict load
-    adaln = config.conditioning == "adaln"
-    encoder = [("action columns", a)] + ([] if adaln else [("state columns", s), ("time columns", t)])
+    t, c = saved.head_time_dim, config.conditioning  # another head_time_dim fails the strict load
+    old = token_columns(saved.action_dim, saved.state_dim, t, c)
+    new = token_columns(config.action_dim, config.state_dim, t, c)
+    encoder = [(f"{name} columns", (n, m)) for (name, n), (_, m) in zip(old, new, strict=True)]
     groups = {  # name → (axis, [(what, (old size, new size)), ...]) along that axis, in order
         "action_encoder.weight": (1, encoder),
         "action_decoder.weight": (0, [("rows", a)]),

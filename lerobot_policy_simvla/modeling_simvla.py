@@ -36,8 +36,8 @@ from .checkpoint import (
 from .checks import (
     batch_layout,
     check_batch,
+    check_config,
     check_noise,
-    check_rtc,
     check_same_model,
     check_tasks,
     check_values,
@@ -272,7 +272,7 @@ class SimVLAPolicy(RolloutCompileGuard, PreTrainedPolicy):
 
     def init_rtc_processor(self):
         """lerobot-rollout --inference.type=rtc sets config.rtc_config on a loaded policy, then calls this."""
-        check_rtc(self.config)
+        check_config(self.config)  # its rules between fields include RTC's
         self.rtc_processor = RTCProcessor(self.config.rtc_config) if self.config.rtc_config else None
 
     def get_optim_params(self) -> list[dict]:

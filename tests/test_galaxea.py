@@ -10,7 +10,7 @@ from galaxea import GALAXEA_ACTION_KEYS, GALAXEA_STATE_KEYS, write_synthetic_gal
 
 from lerobot_policy_simvla import SimVLAPolicy
 from lerobot_policy_simvla.dataset_tools.merge_keys import merge_dataset
-from lerobot_policy_simvla.presets import preset_path
+from lerobot_policy_simvla.tools.presets import preset_path
 
 CAMERAS = (
     '["observation.images.head_rgb","observation.images.left_wrist_rgb","observation.images.right_wrist_rgb"]'

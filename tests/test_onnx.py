@@ -7,6 +7,8 @@ import fnmatch
 import json
 import shutil
 import sys
+import tomllib
+from pathlib import Path
 
 import onnx
 import pytest
@@ -19,7 +21,7 @@ from safetensors.torch import load_file, save_file
 from lerobot_policy_simvla import SimVLAPolicy, action_head
 from lerobot_policy_simvla.checkpoint import HUB_FILES, load_config
 from lerobot_policy_simvla.onnx_runtime import EXPORT_DIR, MANIFEST, OnnxChunk, parity
-from lerobot_policy_simvla.tools.export_onnx import INTEGER_MATMULS, export, main
+from lerobot_policy_simvla.tools.export_onnx import INTEGER_MATMULS, TORCH_FLOOR, export, main
 
 
 def saved_policy(path, vlm_dir, **overrides):
@@ -197,6 +199,22 @@ def test_a_missing_onnxruntime_names_the_extra(exported, monkeypatch):
     monkeypatch.setitem(sys.modules, "onnxruntime", None)  # import onnxruntime raises ImportError
     with pytest.raises(ImportError, match=r"pip install 'lerobot_policy_simvla\[onnx\]'.*simvla-export"):
         onnx_policy(exported)
+
+
+def test_the_onnx_extra_asks_for_the_torch_the_export_needs():
+    """pyproject's onnx extra and simvla-export's refusal name the same torch floor."""
+    pyproject = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())
+    extra = pyproject["project"]["optional-dependencies"]["onnx"]
+    assert "torch>=" + ".".join(map(str, TORCH_FLOOR)) in extra, extra
+
+
+def test_an_older_torch_is_refused_before_any_export(exported, tmp_path, monkeypatch):
+    """The exporters of torch 2.7, 2.9 and 2.10 fail on these graphs (scripts/check_floors.sh with ONNX=1):
+    simvla-export names the floor at once instead of failing deep inside the exporter."""
+    monkeypatch.setattr(torch, "__version__", "2.10.0+cpu")
+    with pytest.raises(RuntimeError, match=r"needs torch >= 2\.11, and this is torch 2\.10\.0\+cpu"):
+        export(str(exported), out=str(tmp_path / "copy"))
+    assert not (tmp_path / "copy").exists()
 
 
 @pytest.mark.parametrize(

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_policy_simvla import presets
+from lerobot_policy_simvla.tools import presets
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "lerobot_policy_simvla"

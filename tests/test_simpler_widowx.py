@@ -34,7 +34,7 @@ from lerobot_policy_simvla.envs.simpler_widowx import (
     matrix_to_euler_sxyz,
     quat_wxyz_to_matrix,
 )
-from lerobot_policy_simvla.presets import preset_path
+from lerobot_policy_simvla.tools.presets import preset_path
 
 REPO = Path(__file__).resolve().parents[1]
 CARROT = "PutCarrotOnPlateInScene-v1"

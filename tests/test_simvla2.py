@@ -199,7 +199,7 @@ def test_presets_are_their_scripts(name, tmp_path):
     optimizer (AdamW (0.9, 0.95), no weight decay, clip 1.0) and schedule (LeRobot's own schedulers)."""
     from lerobot.configs.train import TrainPipelineConfig
 
-    from lerobot_policy_simvla.presets import preset_path
+    from lerobot_policy_simvla.tools.presets import preset_path
 
     args = [f"--output_dir={tmp_path / 'o'}"] + (["--dataset.repo_id=you/calvin"] if "calvin" in name else [])
     cfg = TrainPipelineConfig.from_pretrained(preset_path(name), cli_args=args)

@@ -42,6 +42,10 @@ GRAPHS = {"encoder": "encoder.onnx", "velocity": "velocity.onnx"}
 INT8_VELOCITY = "velocity_int8.onnx"
 INTEGER_MATMULS = ("MatMulInteger", "DynamicQuantizeMatMul", "MatMulIntegerToFloat")
 EXAMPLE_BATCH = 2  # not 1: torch.export would specialise the batch dimension to a constant 1
+# The oldest torch whose exporter writes both graphs (pyproject's onnx extra): 2.7 refuses dynamic_shapes, 2.9
+# guards the batch to != 1, 2.10 has no ONNX function for the invoke_subgraph node of the velocity's
+# nested_compile_region (action_head.py); 2.8 was not tried.
+TORCH_FLOOR = (2, 11)
 
 
 def context_tensors(ctx: ObservationContext) -> dict[str, torch.Tensor]:
@@ -148,6 +152,12 @@ def export(checkpoint: str, out: str | None = None, int8: bool = False) -> Path:
     """Export CKPT's graphs into CKPT/onnx/, or into DIR (a copy of the checkpoint with onnx/ inside);
     returns the checkpoint directory that now holds them."""
     import_onnxruntime()
+    if tuple(int(n) for n in torch.__version__.split(".")[:2]) < TORCH_FLOOR:
+        raise RuntimeError(
+            f"simvla-export needs torch >= {'.'.join(map(str, TORCH_FLOOR))}, and this is torch "
+            f"{torch.__version__}: older torch.onnx exporters fail on these graphs. pip install "
+            "'lerobot_policy_simvla[onnx]' installs a torch that exports (its graphs then run with any torch)"
+        )
     if out is None and not Path(checkpoint).expanduser().is_dir():
         raise ValueError(f"{checkpoint} is a hub checkpoint (its cache is read-only): give --out DIR")
     source = resolve_checkpoint_dir(checkpoint)

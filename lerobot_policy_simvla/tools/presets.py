@@ -17,7 +17,7 @@ def _presets_dir() -> Path:
     install of one, has no such folder in the package, and setuptools' editable finder cannot import a folder
     without an __init__.py (importlib.resources.files raises ModuleNotFoundError there), so the files are read
     where they are: configs/ beside the package folder."""
-    package = Path(__file__).parent
+    package = Path(__file__).parents[1]
     installed = package / "configs"
     return installed if installed.is_dir() else package.parent / "configs"
 

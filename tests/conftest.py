@@ -129,6 +129,13 @@ def tiny_policy_of(policy_type: str, request, **overrides):
     return SimVLA2Policy(make_simvla2_config(*tiny, **overrides))
 
 
+def tiny_flags_of(policy_type: str, request) -> list[str]:
+    """tiny_policy_of's policy as lerobot-train flags, `--policy.type` included."""
+    if policy_type == "simvla":
+        return ["--policy.type=simvla", *tiny_policy_flags(request.getfixturevalue("tiny_smolvlm"))]
+    return tiny_simvla2_flags(*(request.getfixturevalue(name) for name in ("tiny_siglip", "tiny_wordpiece")))
+
+
 def write_dataset(
     root: Path,
     repo_id: str = "local/tiny",

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import make_batch, make_config, tiny_head
+from conftest import make_batch, make_config, tiny_head, tiny_policy_of
 
 import lerobot_policy_simvla
 from lerobot_policy_simvla import SimVLAPolicy
@@ -24,19 +24,24 @@ def test_observation_only_work_happens_once_per_chunk(tiny_smolvlm):
     assert counts == {"context_proj": 1, "action_encoder": 10}
 
 
-def plain_and_fast_actions(vlm, **flags):
-    """Actions of the plain policy and of one with `flags`, same weights, same inputs and noise."""
+BOTH_TYPES = pytest.mark.parametrize("policy_type", ["simvla", "simvla2"])
+
+
+def plain_and_fast_actions(request, policy_type: str, **flags):
+    """Actions of the plain tiny policy of `policy_type` and of one with `flags`, same weights, same inputs
+    and noise."""
     torch.manual_seed(0)
-    plain = SimVLAPolicy(make_config(vlm)).eval()
-    fast = SimVLAPolicy(make_config(vlm, **flags)).eval()
+    plain = tiny_policy_of(policy_type, request).eval()
+    fast = tiny_policy_of(policy_type, request, **flags).eval()
     fast.load_state_dict(plain.state_dict())
     batch, noise = make_batch(), torch.randn(2, 10, 7)
     return plain.predict_action_chunk(batch, noise=noise), fast.predict_action_chunk(batch, noise=noise)
 
 
 @pytest.mark.usefixtures("bf16_native")
-def test_bf16_inference_matches_fp32_within_bf16_tolerance(tiny_smolvlm):
-    a, b = plain_and_fast_actions(tiny_smolvlm, inference_bf16=True)
+@BOTH_TYPES
+def test_bf16_inference_matches_fp32_within_bf16_tolerance(request, policy_type):
+    a, b = plain_and_fast_actions(request, policy_type, inference_bf16=True)
     assert b.dtype == torch.float32
     assert not torch.equal(a, b)  # it really ran in bf16
     assert torch.allclose(a, b, atol=0.1, rtol=0.05), (a - b).abs().max()
@@ -76,9 +81,10 @@ def test_bf16_inference_refuses_training_and_saving(tiny_smolvlm, tmp_path):
         policy.save_pretrained(tmp_path / "ckpt")
 
 
-def test_compiled_model_matches_plain(tiny_smolvlm):
-    a, b = plain_and_fast_actions(tiny_smolvlm, compile_model=True)
-    assert torch.allclose(a, b, atol=1e-5)
+@BOTH_TYPES
+def test_compiled_model_matches_plain(request, policy_type):
+    a, b = plain_and_fast_actions(request, policy_type, compile_model=True)
+    assert torch.allclose(a, b, atol=1e-5), (a - b).abs().max()
 
 
 def test_compiled_model_sees_weights_updated_in_place(tiny_smolvlm):
@@ -99,10 +105,11 @@ def test_compiled_model_sees_weights_updated_in_place(tiny_smolvlm):
 
 
 @pytest.mark.usefixtures("bf16_native")
-def test_compiled_model_on_frozen_bf16_weights_matches_eager_bf16(tiny_smolvlm):
+@BOTH_TYPES
+def test_compiled_model_on_frozen_bf16_weights_matches_eager_bf16(request, policy_type):
     """bf16 + compile_model: inductor folds the inference-only weights in (freezing); same actions."""
-    eager = plain_and_fast_actions(tiny_smolvlm, inference_bf16=True)[1]
-    compiled = plain_and_fast_actions(tiny_smolvlm, inference_bf16=True, compile_model=True)[1]
+    eager = plain_and_fast_actions(request, policy_type, inference_bf16=True)[1]
+    compiled = plain_and_fast_actions(request, policy_type, inference_bf16=True, compile_model=True)[1]
     assert (eager - compiled).abs().max() <= 0.02, (eager - compiled).abs().max()
 
 
@@ -368,13 +375,28 @@ def test_view_tokens_equal_the_vision_models_own_forward(tiny_smolvlm):
         ("tiny_smolvlm", {"conditioning": "adaln"}),
         ("tiny_smolvlm", {"empty_cameras": 1}),
         ("tiny_florence2", {}),
+        ("tiny_siglip", {"mask_padding": True}),
+        ("tiny_siglip", {"mask_padding": True, "empty_cameras": 1}),
     ],
-    ids=["concat", "prefix cache", "cross_attention", "adaln", "an empty view", "florence2"],
+    ids=[
+        "concat",
+        "prefix cache",
+        "cross_attention",
+        "adaln",
+        "an empty view",
+        "florence2",
+        "simvla2",
+        "simvla2, an empty view",
+    ],
 )
 def test_views_to_actions_trace_as_one_graph(request, vlm, flags):
     """The model's tensors-to-actions function (resize and normalisation of the views, the VLM, the Euler
-    loop) has no graph break: torch.compile(fullgraph=True) accepts it (the eager backend: tracing only)."""
-    policy = SimVLAPolicy(make_config(request.getfixturevalue(vlm), **flags)).eval()
+    loop) has no graph break: torch.compile(fullgraph=True) accepts it (the eager backend: tracing only).
+    tiny_siglip: SimVLA 2.0 (its vision tower and instruction embedding)."""
+    if vlm == "tiny_siglip":
+        policy = tiny_policy_of("simvla2", request, **flags).eval()
+    else:
+        policy = SimVLAPolicy(make_config(request.getfixturevalue(vlm), **flags)).eval()
     inputs = policy.prepare_inputs(make_batch(batch_size=1, size=48))  # resized to 64 inside the graph
     noise = torch.randn(1, policy.config.chunk_size, policy.config.action_dim)
     assert inputs.text_mask is not None and not inputs.text_mask.all()  # padded text: a real mask

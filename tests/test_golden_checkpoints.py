@@ -1,6 +1,7 @@
-"""Golden checkpoints: one tiny checkpoint per conditioning mode (tests/fixtures/golden_checkpoints/), saved
-in today's format, with the actions it predicts for a fixed observation and noise. Every later change must
-keep them bit-identical; re-pin a fixture only with the reason written here.
+"""Golden checkpoints: one tiny checkpoint per conditioning mode and one SimVLA 2.0
+(tests/fixtures/golden_checkpoints/), saved in today's format, with the actions it predicts for a fixed
+observation and noise. Every later change must keep them bit-identical; re-pin a fixture only with the reason
+written here.
 
 Each variant's `expected_actions.safetensors` was pinned on a Xeon with AMX (its metadata, added later without
 touching a tensor: cpu GenuineIntel-AVX512-AMX, code 2af1acd). Float results differ in the last bits between
@@ -15,6 +16,9 @@ History: made at commit 2af1acd (before the model moved into `SimVLAPolicy.model
 weight-name mapping of that time and its actions checked unchanged; converted to today's names by loading
 and re-saving (weights, config.json without the pre-release `compile_head`; processors and vlm/ unchanged)
 when the pre-release compatibility code was removed. expected_actions.safetensors was kept as it was.
+simvla2: made with 1441d22's model code on an AMD EPYC of family 25 (Zen 3; its reference pin is that kind's):
+the tiny SigLIP and WordPiece policy (conftest.make_simvla2_config, chunk_size 4, mask_padding on) trained 7
+passes with AdamW on make_batch, through its freeze window (2 passes) and language dropout (0.5).
 """
 
 from pathlib import Path
@@ -24,10 +28,10 @@ import torch
 from conftest import assert_pinned, pin_for_this_cpu
 from safetensors.torch import load_file
 
-from lerobot_policy_simvla import SimVLAPolicy
+from lerobot_policy_simvla import SimVLA2Policy, SimVLAPolicy
 
 FIXTURES = Path(__file__).parent / "fixtures" / "golden_checkpoints"
-VARIANTS = ["concat", "prefix_cache", "cross_attention", "adaln"]
+VARIANTS = ["concat", "prefix_cache", "cross_attention", "adaln", "simvla2"]
 TASKS = ["pick up the black bowl", "put it on the plate"]  # conftest.make_batch(batch_size=2)'s tasks
 
 
@@ -38,7 +42,8 @@ def test_golden_checkpoint_predicts_the_same_actions(variant):
     path = FIXTURES / variant
     pin = pin_for_this_cpu(path / "expected_actions.safetensors")
     expected = load_file(pin)
-    policy = SimVLAPolicy.from_pretrained(path)  # strict: every weight must land
+    policy_class = SimVLA2Policy if variant == "simvla2" else SimVLAPolicy
+    policy = policy_class.from_pretrained(path)  # strict: every weight must land
     assert int(policy.training_forward_passes) == 7
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(path))
     obs = {k: v for k, v in expected.items() if k.startswith("observation.")} | {"task": TASKS}

@@ -16,7 +16,15 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import make_batch, make_config, run_cli, tiny_policy_flags, tiny_policy_of, train_two_steps
+from conftest import (
+    make_batch,
+    make_config,
+    run_cli,
+    tiny_flags_of,
+    tiny_policy_flags,
+    tiny_policy_of,
+    train_two_steps,
+)
 from lerobot.policies.pretrained import PreTrainedPolicy
 
 from lerobot_policy_simvla import SimVLAPolicy, compat
@@ -359,11 +367,13 @@ def test_a_config_with_a_field_of_a_newer_lerobot_names_the_field(trained_checkp
 
 
 ACTIONS_OF = """
-import sys, torch, lerobot
+import json, sys, torch, lerobot
 sys.path.insert(0, "tests")
 from conftest import make_batch
-from lerobot_policy_simvla import SimVLAPolicy
-policy = SimVLAPolicy.from_pretrained(sys.argv[1])
+import lerobot_policy_simvla
+from lerobot.policies.factory import get_policy_class
+kind = json.load(open(f"{sys.argv[1]}/config.json"))["type"]  # simvla or simvla2
+policy = get_policy_class(kind).from_pretrained(sys.argv[1])
 noise = torch.randn(2, 10, 7, generator=torch.Generator().manual_seed(0))
 actions = policy.predict_action_chunk(make_batch(), noise=noise)
 print("LEROBOT", lerobot.__version__, "ACTIONS", actions.flatten().tolist())
@@ -385,10 +395,17 @@ def actions_under(python: str, checkpoint: Path) -> tuple[str, torch.Tensor]:
 
 
 @pytest.mark.skipif(OTHER_PYTHON is None, reason="SIMVLA_OTHER_PYTHON (the other LeRobot's venv) not set")
-def test_checkpoints_load_across_the_two_lerobots_with_the_same_actions(tiny_dataset, tiny_smolvlm, tmp_path):
+@pytest.mark.parametrize("policy_type", ["simvla", "simvla2"])
+def test_checkpoints_load_across_the_two_lerobots_with_the_same_actions(
+    tiny_dataset, request, policy_type, tmp_path
+):
     """Trained by this LeRobot's lerobot-train and by the other's; each loaded under both."""
-    flags = ["--policy.type=simvla", "--dataset.repo_id=local/tiny", f"--dataset.root={tiny_dataset}"]
-    flags += [*tiny_policy_flags(tiny_smolvlm), "--steps=2", "--batch_size=2", "--num_workers=0"]
+    flags = [
+        *tiny_flags_of(policy_type, request),
+        "--dataset.repo_id=local/tiny",
+        f"--dataset.root={tiny_dataset}",
+    ]
+    flags += ["--steps=2", "--batch_size=2", "--num_workers=0"]
     for trainer in (sys.executable, OTHER_PYTHON):
         out = tmp_path / Path(trainer).parents[1].name
         proc = subprocess.run(

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import BIN, run_ranks, tiny_policy_flags
+from conftest import BIN, run_ranks, tiny_flags_of, tiny_policy_flags
 from safetensors.torch import load_file
 
 PROBE = Path(__file__).with_name("ddp_train_probe.py")
@@ -22,7 +22,10 @@ STEPS, BATCH = 3, 2
 TIMEOUT_S = 240
 
 
-def launch(launcher: str, dataset: Path, vlm: Path, out: Path, *probe_flags: str, steps: int = STEPS) -> str:
+def launch(
+    launcher: str, dataset: Path, vlm: Path, out: Path, *probe_flags: str, steps: int = STEPS, policy=None
+) -> str:
+    """The tiny SimVLA on backbone `vlm`, or the policy of the flags `policy` (its --policy.type included)."""
     if launcher == "torchrun":
         cmd = [str(BIN / "torchrun"), "--standalone", "--nproc_per_node=2"]
     else:  # what LeRobot documents for multi-GPU; on a CPU-only machine it runs the same gloo processes
@@ -39,10 +42,9 @@ def launch(launcher: str, dataset: Path, vlm: Path, out: Path, *probe_flags: str
     cmd += [
         str(PROBE),
         f"--probe_out={out / 'dump'}",
-        "--policy.type=simvla",
+        *(policy or ["--policy.type=simvla", *tiny_policy_flags(vlm)]),
         "--dataset.repo_id=local/tiny",
         f"--dataset.root={dataset}",
-        *tiny_policy_flags(vlm),
         f"--steps={steps}",
         f"--batch_size={BATCH}",
         "--num_workers=0",
@@ -68,9 +70,16 @@ def differing(states) -> list[str]:
     return [k for k in a if not torch.equal(a[k], b[k])]
 
 
-@pytest.mark.parametrize("launcher", ["torchrun", "accelerate"])
-def test_two_ranks_train_the_same_model(launcher, tiny_dataset, tiny_smolvlm, tmp_path):
-    log = launch(launcher, tiny_dataset, tiny_smolvlm, tmp_path)
+@pytest.mark.parametrize(
+    "launcher, policy_type", [("torchrun", "simvla"), ("accelerate", "simvla"), ("torchrun", "simvla2")]
+)
+def test_two_ranks_train_the_same_model(launcher, policy_type, tiny_dataset, request, tmp_path):
+    policy = tiny_flags_of(policy_type, request)
+    if (
+        policy_type == "simvla2"
+    ):  # its freeze window over the first step: both ranks freeze and unfreeze alike
+        policy += ["--policy.vlm_freeze_steps=1", "--policy.language_dropout=0.5"]
+    log = launch(launcher, tiny_dataset, None, tmp_path, policy=policy)
     assert f"effective batch size: {2 * BATCH}" in log
     metas, states = load_ranks(tmp_path)
     assert [m["rank"] for m in metas] == [0, 1] and all(m["world_size"] == 2 for m in metas)

@@ -161,6 +161,7 @@ def wait_for(condition, what: str, proc: subprocess.Popen, timeout_s: float = 12
 @pytest.mark.skipif(
     not hasattr(PreTrainedPolicy, "drop_queued_actions"), reason="interactive rollout is LeRobot main's"
 )
+@BOTH_TYPES
 def test_interactive_rollout_drops_the_queued_actions_when_the_task_changes(robot_checkpoint, tmp_path):
     """lerobot-rollout --interactive=true, the operator typing /start, then a new instruction mid-run: the
     actions SimVLA queued under the old one are dropped (LeRobot's drop_queued_actions clears the policy's

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 import torch
-from conftest import BIN, make_batch, run_cli, tiny_policy_flags, write_dataset
+from conftest import BIN, make_batch, run_cli, tiny_policy_flags, tiny_simvla2_flags, write_dataset
 from test_precision import probed_training
 
 from lerobot_policy_simvla import SimVLAPolicy
@@ -17,17 +17,18 @@ from lerobot_policy_simvla import SimVLAPolicy
 STEP_LOSS = re.compile(r"step:(\d+) .*?loss:([0-9.]+)")
 
 
-def train_flags(dataset: Path, vlm: Path, out: Path, steps: int, **extra) -> list[str]:
+def train_flags(dataset: Path, vlm: Path, out: Path | None, steps: int, policy=None, **extra) -> list[str]:
+    """The tiny SimVLA on backbone `vlm`, or the policy of the flags `policy` (its --policy.type included), on
+    `dataset`; out=None: no --output_dir (the caller adds it)."""
     flags = [
-        "--policy.type=simvla",
+        *(policy or ["--policy.type=simvla", *tiny_policy_flags(vlm)]),
         "--dataset.repo_id=local/tiny",
         f"--dataset.root={dataset}",
-        *tiny_policy_flags(vlm),
         f"--steps={steps}",
         "--batch_size=4",
         "--num_workers=0",
         "--wandb.enable=false",
-        f"--output_dir={out}",
+        *([f"--output_dir={out}"] if out else []),
         "--log_freq=1",
     ]
     return flags + [f"--{k}={v}" for k, v in extra.items()]
@@ -62,43 +63,59 @@ def test_train_checkpoint_load_and_identical_actions(tiny_dataset, tiny_smolvlm,
     assert torch.equal(act_a, act_b)
 
 
-def test_killed_run_resumes_on_the_same_loss_trajectory(tiny_dataset, tiny_smolvlm, tmp_path):
-    """Also runs the fused AdamW preset: its optimizer type must parse back from train_config.json on
-    resume."""
-    steps = 60
-    fused = {"policy.optimizer_fused": "true"}
-    full = run_cli(
-        "lerobot-train",
-        *train_flags(tiny_dataset, tiny_smolvlm, tmp_path / "full", steps, save_freq=5, **fused),
-    )
+def killed_and_resumed(flags: list[str], out: Path, steps: int) -> tuple[dict, dict, int, dict]:
+    """`lerobot-train flags` run whole, then again killed at its first checkpoint and resumed with
+    --resume=true: (the whole run's losses, the resumed run's, the step it was killed at, the
+    train_config.json the resume read)."""
+    full = run_cli("lerobot-train", *flags, f"--output_dir={out / 'full'}")
     reference = losses(full.stdout + full.stderr)
     assert len(reference) == steps
-
-    out = tmp_path / "killed"
+    killed = out / "killed"
     proc = subprocess.Popen(
-        [
-            str(BIN / "lerobot-train"),
-            *train_flags(tiny_dataset, tiny_smolvlm, out, steps, save_freq=5, **fused),
-        ],
+        [str(BIN / "lerobot-train"), *flags, f"--output_dir={killed}"],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
-    last = out / "checkpoints" / "last"
+    last = killed / "checkpoints" / "last"
     deadline = time.time() + 600
     while not last.exists() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     killed_at = int(last.resolve().name)
-    train_config = json.loads((last / "pretrained_model" / "train_config.json").read_text())
-    assert train_config["optimizer"]["type"] == "simvla_adamw_fused"
     assert killed_at < steps, "the run finished before it could be killed"
+    train_config = json.loads((last / "pretrained_model" / "train_config.json").read_text())
     resumed = run_cli(
         "lerobot-train", f"--config_path={last}/pretrained_model/train_config.json", "--resume=true"
     )
     after = losses(resumed.stdout + resumed.stderr)
     assert min(after) == killed_at + 1 and max(after) == steps
+    return reference, after, killed_at, train_config
+
+
+def test_killed_run_resumes_on_the_same_loss_trajectory(tiny_dataset, tiny_smolvlm, tmp_path):
+    """Also runs the fused AdamW preset: its optimizer type must parse back from train_config.json on
+    resume."""
+    flags = train_flags(
+        tiny_dataset, tiny_smolvlm, None, 60, save_freq=5, **{"policy.optimizer_fused": "true"}
+    )
+    reference, after, _, train_config = killed_and_resumed(flags, tmp_path, 60)
     assert after == {s: reference[s] for s in after}  # same data order, noise, t and dropout per step
+    assert train_config["optimizer"]["type"] == "simvla_adamw_fused"
+
+
+def test_a_simvla2_run_resumes_exactly_across_its_freeze_window(
+    tiny_dataset, tiny_siglip, tiny_wordpiece, tmp_path
+):
+    """SimVLA 2.0's recipe parts that a resume must carry: the VLM freeze window (here 8 passes, so the run is
+    killed inside it and resumes across its end), language dropout drawn per sample, the LR groups (vision,
+    text embedding, head) and the warm-up scheduler. The resumed losses are the whole run's, step for step."""
+    simvla2 = tiny_simvla2_flags(tiny_siglip, tiny_wordpiece)
+    extra = {"save_freq": 5, "policy.vlm_freeze_steps": 8, "policy.language_dropout": 0.5}
+    flags = train_flags(tiny_dataset, None, None, 16, policy=simvla2, **extra)
+    reference, after, killed_at, _ = killed_and_resumed(flags, tmp_path, 16)
+    assert killed_at < 8, killed_at  # killed inside the freeze window
+    assert after == {s: reference[s] for s in after}
 
 
 def test_each_seed_draws_its_own_training_noise(tiny_dataset, tiny_smolvlm, tmp_path):

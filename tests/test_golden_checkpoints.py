@@ -18,7 +18,9 @@ and re-saving (weights, config.json without the pre-release `compile_head`; proc
 when the pre-release compatibility code was removed. expected_actions.safetensors was kept as it was.
 simvla2: made with 1441d22's model code on an AMD EPYC of family 25 (Zen 3; its reference pin is that kind's):
 the tiny SigLIP and WordPiece policy (conftest.make_simvla2_config, chunk_size 4, mask_padding on) trained 7
-passes with AdamW on make_batch, through its freeze window (2 passes) and language dropout (0.5).
+passes with AdamW on make_batch, through its freeze window (2 passes) and language dropout (0.5). Its
+AuthenticAMD-AVX512-AVX512BF16 pin: the same observation and noise at 8a92b0f on a Zen 5 EPYC, within 5e-7 of
+the reference pin there.
 """
 
 from pathlib import Path

@@ -75,9 +75,7 @@ def differing(states) -> list[str]:
 )
 def test_two_ranks_train_the_same_model(launcher, policy_type, tiny_dataset, request, tmp_path):
     policy = tiny_flags_of(policy_type, request)
-    if (
-        policy_type == "simvla2"
-    ):  # its freeze window over the first step: both ranks freeze and unfreeze alike
+    if policy_type == "simvla2":  # a freeze window over the first step: both ranks freeze and unfreeze alike
         policy += ["--policy.vlm_freeze_steps=1", "--policy.language_dropout=0.5"]
     log = launch(launcher, tiny_dataset, None, tmp_path, policy=policy)
     assert f"effective batch size: {2 * BATCH}" in log
